@@ -1,0 +1,510 @@
+"""A lightweight SMAC-like combat env: a PettingZoo ParallelEnv, simulated by numba kernels.
+
+    env = combat_env("3s5z")                                   # one of MAPS
+    env = combat_env(allies={"stalker": 2, "zealot": 1},       # or any unit counts
+                     enemies={"zealot": 4}, episode_limit=100)
+    obs, infos = env.reset(seed=0)
+    mask = infos["agent_0"]["action_mask"]                    # int8, 1 = legal
+
+It keeps what makes SMAC a test of heterogeneous roles: unit types (stalker, zealot, colossus,
+marine, marauder, medivac) with their hp, shields, armour, damage, bonus damage, cooldowns and
+speeds; shields that absorb first and regenerate; zealot double hits; colossus line splash;
+medivac healing with energy; ranged vs melee; focus fire. The agent interface is SMAC's: actions
+0 no-op (dead agents only), 1 stop, 2-5 move N/S/E/W, 6+k attack enemy k (a medivac's 6+k heals
+ally k); SMAC's observation and state layouts and sizes; SMAC's shaped reward scaled so the best
+episode return is 20; the per-map episode limit, reported as truncation.
+
+Simplifications (SC2 is far richer): an open square arena without terrain; no projectiles (hits
+land at once); units act one after another within a tick (the team that goes first alternates);
+collisions are a pairwise push-apart of ground units; the colossus beam hits every ground enemy
+within 0.5 of a 3-unit segment through its target, perpendicular to the shot; medivacs heal
+9 hp/s for 1 energy per 3 hp; zealots, colossi and marauders cannot shoot air (the medivac).
+The built-in enemy attack-moves toward the allies' start (engaging the nearest ally in sight);
+enemy medivacs heal the most damaged team-mate in sight and otherwise follow their army.
+
+PettingZoo conventions: an agent that dies is terminated on that step and leaves `env.agents`;
+at the end of an episode (win, loss, draw or time limit) every agent in that step's infos gets
+`battle_won` and `episode = {"r": return, "l": length}`. Illegal input raises ValueError.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from envs import _combat_kernels as K
+
+
+@dataclass(frozen=True)
+class UnitType:
+    """StarCraft II stats (as SMAClite lists them). Ranges are edge to edge; `mask_range` is
+    SMAC's shooting range for action masks (6 for all but the colossus)."""
+
+    hp: float
+    shield: float
+    armour: float
+    damage: float
+    hits: int
+    cooldown: float  # seconds
+    speed: float  # distance per second
+    range: float
+    radius: float
+    bonus: float = 0.0
+    bonus_vs: int = K.BONUS_NONE
+    armoured: bool = False
+    light: bool = False
+    air: bool = False
+    hits_air: bool = True
+    healer: bool = False
+    splash: bool = False
+    mask_range: float = 6.0
+
+
+UNIT_TYPES: dict[str, UnitType] = {
+    "stalker": UnitType(80, 80, 1, 13, 1, 1.34, 4.13, 6.0, 0.625, bonus=5, bonus_vs=K.BONUS_ARMOURED, armoured=True),
+    "zealot": UnitType(100, 50, 1, 8, 2, 0.86, 3.15, 0.1, 0.5, light=True, hits_air=False),
+    "colossus": UnitType(
+        200, 150, 1, 10, 2, 1.07, 3.15, 7.0, 1.0, bonus=5, bonus_vs=K.BONUS_LIGHT, armoured=True,
+        hits_air=False, splash=True, mask_range=7.0,
+    ),
+    "marine": UnitType(45, 0, 0, 6, 1, 0.61, 3.15, 5.0, 0.375, light=True),
+    "marauder": UnitType(125, 0, 1, 10, 1, 1.07, 3.15, 6.0, 0.5625, bonus=10, bonus_vs=K.BONUS_ARMOURED, armoured=True, hits_air=False),
+    "medivac": UnitType(150, 0, 1, 0, 0, 1.0, 3.5, 4.0, 0.75, armoured=True, air=True, hits_air=False, healer=True),
+}
+
+
+@dataclass(frozen=True)
+class CombatMap:
+    """Unit counts per team (in agent order) and the episode limit in agent steps."""
+
+    allies: tuple[tuple[str, int], ...]
+    enemies: tuple[tuple[str, int], ...]
+    episode_limit: int
+
+
+MAPS: dict[str, CombatMap] = {
+    "3m": CombatMap((("marine", 3),), (("marine", 3),), 60),
+    "8m": CombatMap((("marine", 8),), (("marine", 8),), 120),
+    "2s3z": CombatMap((("stalker", 2), ("zealot", 3)), (("stalker", 2), ("zealot", 3)), 120),
+    "3s5z": CombatMap((("stalker", 3), ("zealot", 5)), (("stalker", 3), ("zealot", 5)), 150),
+    "1c3s5z": CombatMap(
+        (("colossus", 1), ("stalker", 3), ("zealot", 5)), (("colossus", 1), ("stalker", 3), ("zealot", 5)), 180
+    ),
+    "3s5z_vs_3s6z": CombatMap((("stalker", 3), ("zealot", 5)), (("stalker", 3), ("zealot", 6)), 170),
+    "MMM": CombatMap(
+        (("medivac", 1), ("marauder", 2), ("marine", 7)), (("medivac", 1), ("marauder", 2), ("marine", 7)), 150
+    ),
+    "MMM2": CombatMap(
+        (("medivac", 1), ("marauder", 2), ("marine", 7)), (("medivac", 1), ("marauder", 3), ("marine", 8)), 180
+    ),
+}
+
+ARENA_SIZE = 32.0
+START_GAP = 14.0  # distance between the two armies' centres at the start (beyond sight range)
+FORMATION_SPACING = 1.5
+FORMATION_ROWS = 5
+START_JITTER = 0.5  # per-unit uniform jitter of the start positions, and the army's y offset
+GAME_SECONDS_PER_STEP = 8 / 22.4  # SMAC: 8 game loops per agent step, 22.4 loops per second
+REWARD_DEATH = 10.0
+REWARD_WIN = 200.0
+MAX_EPISODE_RETURN = 20.0
+
+
+def _expand(counts: tuple[tuple[str, int], ...] | dict[str, int], side: str) -> list[str]:
+    items = counts.items() if isinstance(counts, dict) else counts
+    names: list[str] = []
+    for name, count in items:
+        if name not in UNIT_TYPES:
+            raise ValueError(f"unknown unit type {name!r} for the {side}; known: {', '.join(UNIT_TYPES)}")
+        names += [name] * int(count)
+    if not names:
+        raise ValueError(f"the {side} need at least one unit")
+    return names
+
+
+class CombatEnv(ParallelEnv):
+    """SMAC-like battle of `allies` (the agents) against the built-in AI's `enemies`."""
+
+    metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
+
+    def __init__(
+        self,
+        allies: list[str],
+        enemies: list[str],
+        episode_limit: int,
+        map_name: str = "custom",
+        render_mode: str | None = None,
+        ticks_per_step: int = 8,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if episode_limit < 1 or ticks_per_step < 1:
+            raise ValueError(f"episode_limit and ticks_per_step must be >= 1, got {episode_limit}, {ticks_per_step}")
+        self.map_name = map_name
+        self.render_mode = render_mode
+        self.episode_limit = int(episode_limit)
+        self.ticks_per_step = int(ticks_per_step)
+        self.unit_types = list(allies)  # ally (agent) unit type names, in agent order
+        self.enemy_unit_types = list(enemies)
+        self.n_allies, self.n_enemies = len(allies), len(enemies)
+        self.n_actions = K.N_ACTIONS_NO_ATTACK + self.n_enemies
+        if any(UNIT_TYPES[t].healer for t in allies) and self.n_allies > self.n_actions - K.N_ACTIONS_NO_ATTACK:
+            raise ValueError("a medivac heals ally k with action 6+k, so there may be no more allies than enemies")
+        self.possible_agents = [f"agent_{i}" for i in range(self.n_allies)]
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+
+        # SMAC's feature sizes: one-hot unit types only when the map has more than one type,
+        # a shield feature only for a team with shields (Protoss).
+        map_types = sorted(set(allies) | set(enemies))  # SMAC numbers types alphabetically
+        self.type_bits = len(map_types) if len(map_types) > 1 else 0
+        self.ally_shield_bits = int(any(UNIT_TYPES[t].shield > 0 for t in allies))
+        self.enemy_shield_bits = int(any(UNIT_TYPES[t].shield > 0 for t in enemies))
+        enemy_feats = 5 + self.enemy_shield_bits + self.type_bits
+        ally_feats = 5 + self.ally_shield_bits + self.type_bits
+        self.obs_size = 4 + self.n_enemies * enemy_feats + (self.n_allies - 1) * ally_feats + ally_feats - 4
+        self.state_size = (
+            self.n_allies * (4 + self.ally_shield_bits + self.type_bits)
+            + self.n_enemies * (3 + self.enemy_shield_bits + self.type_bits)
+            + self.n_allies * self.n_actions
+        )
+        self.state_space = spaces.Box(-1.0, 1.0, (self.state_size,), np.float32)
+        self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_size,), np.float32)
+        self._action_space = spaces.Discrete(self.n_actions)
+
+        self._stats = self._stat_table(allies + enemies, map_types)
+        self._units = np.zeros((self.n_allies + self.n_enemies, K.N_COLUMNS))
+        self._last_actions = np.zeros((self.n_allies, self.n_actions), np.float32)
+        self._masks = np.zeros((self.n_allies, self.n_actions), np.int8)
+        enemy_value = sum(UNIT_TYPES[t].hp + UNIT_TYPES[t].shield + REWARD_DEATH for t in enemies)
+        self._reward_scale = MAX_EPISODE_RETURN / (enemy_value + REWARD_WIN)
+        self._dt = GAME_SECONDS_PER_STEP / self.ticks_per_step
+        self._rng = np.random.default_rng()
+        self._steps = 0
+        self._return = 0.0
+
+    # --- spaces -----------------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Box:
+        self._check_agent(agent)
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Discrete:
+        self._check_agent(agent)
+        return self._action_space
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+
+    # --- episode ----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Place both armies (start positions jittered by the seed) and return (obs, infos)."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        units = self._units
+        units[:] = self._stats
+        cy = 0.5 * ARENA_SIZE
+        ally_x = 0.5 * (ARENA_SIZE - START_GAP)
+        ally_xy = self._formation(self.n_allies, ally_x, cy, -1.0)
+        enemy_xy = self._formation(self.n_enemies, ally_x + START_GAP, cy, 1.0)
+        units[:, K.X:K.Y + 1] = np.concatenate([ally_xy, enemy_xy])
+        units[:, K.HP] = units[:, K.HP_MAX]
+        units[:, K.SHIELD] = units[:, K.SHIELD_MAX]
+        units[:, K.ENERGY] = np.where(units[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
+        units[:, K.ALIVE] = 1.0
+        units[:, K.TARGET] = -1.0
+        units[:, K.ORDER] = K.STOP
+        enemies = units[self.n_allies:]
+        enemies[:, K.ORDER] = K.ATTACK_MOVE
+        enemies[:, K.GOAL_X] = ally_xy[:, 0].mean()
+        enemies[:, K.GOAL_Y] = ally_xy[:, 1].mean()
+        self._last_actions[:] = 0.0
+        self._steps = 0
+        self._return = 0.0
+        self.agents = self.possible_agents[:]
+        obs, masks = self._observe()
+        infos = {agent: {"action_mask": masks[i]} for i, agent in enumerate(self.agents)}
+        return {agent: obs[i] for i, agent in enumerate(self.agents)}, infos
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        """Apply one action per live agent, run the game for `ticks_per_step` ticks."""
+        if not self.agents:
+            raise ValueError("step() called with no live agents: the episode is over, call reset()")
+        acts = self._parse_actions(actions)
+        units = self._units
+        K.give_orders(units, acts, ARENA_SIZE, ARENA_SIZE, self._last_actions)
+        reward = K.simulate(units, self.n_allies, self.ticks_per_step, self._dt, ARENA_SIZE, ARENA_SIZE)
+        result = K.outcome(units, self.n_allies)
+        if result == K.WON:
+            reward += REWARD_WIN
+        reward *= self._reward_scale
+        self._steps += 1
+        self._return += reward
+        obs, masks = self._observe()
+
+        agents = self.agents
+        index = self._index
+        alive = units[: self.n_allies, K.ALIVE].tolist()
+        ended = result != K.RUNNING
+        truncated = not ended and self._steps >= self.episode_limit
+        rewards = dict.fromkeys(agents, reward)
+        if ended:
+            terminations = dict.fromkeys(agents, True)
+        else:
+            terminations = {agent: alive[index[agent]] == 0.0 for agent in agents}
+        truncations = dict.fromkeys(agents, truncated)
+        infos = {agent: {"action_mask": masks[index[agent]]} for agent in agents}
+        if ended or truncated:
+            episode = {"r": self._return, "l": self._steps}
+            for info in infos.values():
+                info["battle_won"] = result == K.WON
+                info["episode"] = episode
+            self.agents = []
+        elif not all(alive):
+            self.agents = [agent for agent in agents if alive[index[agent]]]
+        return {agent: obs[index[agent]] for agent in agents}, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """SMAC's global state, float32 of shape (state_size,)."""
+        state = np.empty(self.state_size, np.float32)
+        K.fill_state(
+            self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits,
+            ARENA_SIZE, ARENA_SIZE, self._last_actions, state,
+        )
+        return state
+
+    def action_masks(self) -> np.ndarray:
+        """Legal actions of all agents, dead ones included (only no-op), int8 (n_allies, n_actions)."""
+        return self._masks.copy()
+
+    def close(self) -> None:
+        pass
+
+    # --- helpers ----------------------------------------------------------------------------------
+    def _observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fresh obs and mask arrays (callers may keep them), masks also kept for validation."""
+        masks = np.empty((self.n_allies, self.n_actions), np.int8)
+        K.fill_masks(self._units, self.n_allies, ARENA_SIZE, ARENA_SIZE, masks)
+        obs = np.empty((self.n_allies, self.obs_size), np.float32)
+        K.fill_obs(
+            self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits, masks, obs
+        )
+        self._masks = masks
+        return obs, masks
+
+    def _parse_actions(self, actions: dict[str, int]) -> np.ndarray:
+        """Actions of all agents as an int64 array (dead agents: no-op); raise on illegal input."""
+        if actions.keys() - self.agents:
+            for agent, action in actions.items():
+                if agent not in self._index:
+                    raise ValueError(f"action {action!r} for unknown agent {agent!r}")
+                if agent not in self.agents and action != 0:
+                    raise ValueError(f"action {action!r} for agent {agent!r}: the agent is dead, only no-op (0) is legal")
+        try:
+            acts = np.array([actions.get(agent, 0) for agent in self.possible_agents], dtype=np.int64)
+        except (TypeError, ValueError):
+            raise ValueError(f"actions must be integers, got {actions!r}") from None
+        bad = K.first_illegal(acts, self._masks)
+        if bad >= 0:
+            agent, action = self.possible_agents[bad], acts[bad]
+            if agent in self.agents and agent not in actions:
+                reason = "no action given for a live agent"
+            elif not 0 <= action < self.n_actions:
+                reason = f"out of range 0..{self.n_actions - 1}"
+            elif action == 0:
+                reason = "no-op is only legal for dead agents"
+            else:
+                reason = f"unavailable (legal: {np.flatnonzero(self._masks[bad]).tolist()})"
+            raise ValueError(f"action {action} for agent {agent!r}: {reason}")
+        return acts
+
+    def _formation(self, n: int, x: float, y: float, backward: float) -> np.ndarray:
+        """Columns of up to FORMATION_ROWS units around (x, y), extending away from the enemy;
+        the army's y and every unit get uniform jitter."""
+        i = np.arange(n)
+        rows = min(n, FORMATION_ROWS)
+        n_cols = (n + FORMATION_ROWS - 1) // FORMATION_ROWS
+        col = i // FORMATION_ROWS
+        xs = x + backward * (col - 0.5 * (n_cols - 1)) * FORMATION_SPACING
+        ys = y + (i % FORMATION_ROWS - 0.5 * (rows - 1)) * FORMATION_SPACING
+        ys = ys + self._rng.uniform(-START_JITTER, START_JITTER) * 2.0
+        xy = np.stack([xs, ys], axis=1) + self._rng.uniform(-START_JITTER, START_JITTER, (n, 2))
+        return xy
+
+    def _stat_table(self, names: list[str], map_types: list[str]) -> np.ndarray:
+        table = np.zeros((len(names), K.N_COLUMNS))
+        for u, name in enumerate(names):
+            t = UNIT_TYPES[name]
+            row = table[u]
+            row[K.HP_MAX], row[K.SHIELD_MAX], row[K.ARMOUR] = t.hp, t.shield, t.armour
+            row[K.DAMAGE], row[K.HITS], row[K.COOLDOWN] = t.damage, t.hits, t.cooldown
+            row[K.BONUS], row[K.BONUS_VS] = t.bonus, t.bonus_vs
+            row[K.SPEED], row[K.RANGE], row[K.MASK_RANGE], row[K.RADIUS] = t.speed, t.range, t.mask_range, t.radius
+            row[K.AIR], row[K.HEALER], row[K.HITS_AIR], row[K.SPLASH] = t.air, t.healer, t.hits_air, t.splash
+            row[K.ARMOURED], row[K.LIGHT] = t.armoured, t.light
+            row[K.TEAM] = u >= self.n_allies
+            row[K.TYPE_BIT] = map_types.index(name) if self.type_bits else -1
+        return table
+
+    # --- rendering --------------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        """An RGB frame (uint8, H x W x 3): allies blue, enemies red, inner colour by unit type,
+        health bar (green) and shield bar (cyan) above each live unit."""
+        if self.render_mode is None:
+            return None
+        return render_frame(self._units, self.n_allies, ARENA_SIZE)
+
+
+# --- drawing (numpy only) -----------------------------------------------------------------------
+_TEAM_COLOURS = np.array([[40, 110, 230], [220, 60, 50]], np.uint8)
+_TYPE_COLOURS = {
+    "stalker": (250, 220, 70), "zealot": (250, 150, 40), "colossus": (170, 90, 230),
+    "marine": (90, 220, 90), "marauder": (30, 140, 60), "medivac": (255, 255, 255),
+}
+_TYPE_BY_STATS = {(t.hp, t.shield, t.speed): name for name, t in UNIT_TYPES.items()}
+
+
+def _disc(frame: np.ndarray, cx: float, cy: float, r: float, colour: tuple | np.ndarray) -> None:
+    h, w, _ = frame.shape
+    x0, x1 = max(int(cx - r), 0), min(int(cx + r) + 2, w)
+    y0, y1 = max(int(cy - r), 0), min(int(cy + r) + 2, h)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    frame[y0:y1, x0:x1][inside] = colour
+
+
+def _bar(frame: np.ndarray, x0: float, y: float, width: float, frac: float, colour: tuple) -> None:
+    h, w, _ = frame.shape
+    xa, xb = max(int(x0), 0), min(int(x0 + width), w)
+    ya, yb = max(int(y), 0), min(int(y) + 2, h)
+    frame[ya:yb, xa:xb] = (60, 60, 60)
+    frame[ya:yb, xa:max(xa, min(int(x0 + width * frac), w))] = colour
+
+
+def render_frame(units: np.ndarray, n_allies: int, arena: float, scale: int = 12) -> np.ndarray:
+    """Draw the unit table (see `_combat_kernels`) as an RGB frame, y axis pointing up."""
+    size = int(arena * scale)
+    frame = np.full((size, size, 3), 235, np.uint8)
+    for u in range(units.shape[0]):
+        if units[u, K.ALIVE] == 0.0:
+            continue
+        row = units[u]
+        cx, cy = row[K.X] * scale, size - row[K.Y] * scale
+        r = max(row[K.RADIUS] * scale, 3.0)
+        name = _TYPE_BY_STATS[(row[K.HP_MAX], row[K.SHIELD_MAX], row[K.SPEED])]
+        _disc(frame, cx, cy, r, _TEAM_COLOURS[int(u >= n_allies)])
+        _disc(frame, cx, cy, 0.5 * r, _TYPE_COLOURS[name])
+        _bar(frame, cx - r, cy - r - 4, 2 * r, row[K.HP] / row[K.HP_MAX], (40, 200, 40))
+        if row[K.SHIELD_MAX] > 0:
+            _bar(frame, cx - r, cy - r - 7, 2 * r, row[K.SHIELD] / row[K.SHIELD_MAX], (40, 200, 230))
+    return frame
+
+
+def write_gif(
+    env: CombatEnv,
+    policy: Callable[[dict, dict], dict],
+    path: str,
+    seed: int | None = None,
+    fps: int = 8,
+) -> int:
+    """Play one episode with `policy(obs, infos) -> actions` and write it as a GIF; returns the
+    number of frames. `env` needs render_mode="rgb_array"."""
+    import imageio.v2 as imageio
+
+    if env.render_mode != "rgb_array":
+        raise ValueError(f"write_gif needs an env made with render_mode='rgb_array', got {env.render_mode!r}")
+    obs, infos = env.reset(seed=seed)
+    frames = [env.render()]
+    while env.agents:
+        obs, _, _, _, infos = env.step(policy(obs, infos))
+        frames.append(env.render())
+    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+    return len(frames)
+
+
+# --- scripted policies (baselines, tests, GIFs) -------------------------------------------------
+def random_policy(rng: np.random.Generator) -> Callable[[dict, dict], dict]:
+    """Uniformly random legal actions."""
+
+    def act(obs: dict, infos: dict) -> dict:
+        return {agent: int(rng.choice(np.flatnonzero(info["action_mask"]))) for agent, info in infos.items()
+                if agent in obs and info["action_mask"][0] == 0}
+
+    return act
+
+
+def focus_fire_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
+    """Scripted team: everyone attacks the live enemy nearest to the team's centre (if in range,
+    else its weakest enemy in range, else walks toward it); medivacs heal the most damaged ally in
+    range. Reads unit positions from the env (a privileged script, not a learner)."""
+
+    def act(obs: dict, infos: dict) -> dict:
+        units = env._units
+        n = env.n_allies
+        alive = units[:n, K.ALIVE] > 0
+        enemies = np.flatnonzero(units[n:, K.ALIVE] > 0)
+        centre = units[:n][alive][:, [K.X, K.Y]].mean(axis=0)
+        enemy_xy = units[n + enemies][:, [K.X, K.Y]]
+        focus = enemies[np.argmin(np.linalg.norm(enemy_xy - centre, axis=1))] if len(enemies) else -1
+        actions = {}
+        for agent in obs:
+            i = env._index[agent]
+            mask = infos[agent]["action_mask"]
+            if mask[0]:  # dead this step
+                continue
+            legal = np.flatnonzero(mask[K.N_ACTIONS_NO_ATTACK:])
+            if units[i, K.HEALER] > 0:
+                if len(legal):
+                    frac = units[legal, K.HP] / units[legal, K.HP_MAX]
+                    actions[agent] = K.N_ACTIONS_NO_ATTACK + int(legal[np.argmin(frac)])
+                else:
+                    actions[agent] = 1
+                continue
+            if focus >= 0 and mask[K.N_ACTIONS_NO_ATTACK + focus]:
+                actions[agent] = K.N_ACTIONS_NO_ATTACK + int(focus)
+            elif len(legal):
+                health = units[n + legal, K.HP] + units[n + legal, K.SHIELD]
+                actions[agent] = K.N_ACTIONS_NO_ATTACK + int(legal[np.argmin(health)])
+            elif focus >= 0:
+                dx, dy = units[n + focus, K.X] - units[i, K.X], units[n + focus, K.Y] - units[i, K.Y]
+                move = (4 if dx > 0 else 5) if abs(dx) >= abs(dy) else (2 if dy > 0 else 3)
+                actions[agent] = move if mask[move] else 1
+            else:
+                actions[agent] = 1
+        return actions
+
+    return act
+
+
+def combat_env(
+    map_name: str | None = None,
+    *,
+    allies: dict[str, int] | None = None,
+    enemies: dict[str, int] | None = None,
+    episode_limit: int | None = None,
+    render_mode: str | None = None,
+    ticks_per_step: int = 8,
+) -> CombatEnv:
+    """A combat env for a map of MAPS, or (map_name=None) for unit counts such as
+    `allies={"stalker": 2, "zealot": 3}, enemies={"zealot": 5}, episode_limit=120`."""
+    if map_name is not None:
+        if map_name not in MAPS:
+            raise ValueError(f"unknown combat map {map_name!r}; known: {', '.join(MAPS)}")
+        if allies is not None or enemies is not None:
+            raise ValueError("give either map_name or allies/enemies, not both")
+        spec = MAPS[map_name]
+        allies_list, enemies_list = _expand(spec.allies, "allies"), _expand(spec.enemies, "enemies")
+        limit = spec.episode_limit if episode_limit is None else episode_limit
+    else:
+        if allies is None or enemies is None or episode_limit is None:
+            raise ValueError("a custom map needs allies, enemies and episode_limit")
+        allies_list, enemies_list, limit = _expand(allies, "allies"), _expand(enemies, "enemies"), episode_limit
+        map_name = "custom"
+    return CombatEnv(allies_list, enemies_list, limit, map_name, render_mode, ticks_per_step)
