@@ -1,0 +1,81 @@
+"""Steps/s of each MaMuJoCo scenario: raw single-agent env vs gymnasium-robotics vs ours, in one run.
+
+    python benchmarks/env_speed.py [--steps 5000] [--repeats 3]
+
+All three step the same pre-drawn random actions (drawing them is not timed), reset on episode end,
+and the best of `--repeats` timings is kept to damp noise from other processes. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Callable
+
+import numpy as np
+from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
+
+from envs.mamujoco import mamujoco_env, parse_name, walker3x2_factorization
+
+SCENARIOS = ("halfcheetah2x3", "walker3x2", "ant4x2", "humanoid9|8")
+
+
+def _steps_per_s(step: Callable[[int], bool], reset: Callable[[], None], n_steps: int) -> float:
+    """Time `n_steps` calls of `step(t)` (which returns True when the episode ended)."""
+    reset()
+    start = time.perf_counter()
+    for t in range(n_steps):
+        if step(t):
+            reset()
+    return n_steps / (time.perf_counter() - start)
+
+
+def bench(name: str, n_steps: int, repeats: int) -> tuple[float, float, float]:
+    scenario, conf = parse_name(name)
+    factorization = walker3x2_factorization() if name == "walker3x2" else None
+    gr = MultiAgentMujocoEnv(scenario, conf, agent_factorization=factorization)
+    ours = mamujoco_env(name)
+    raw = gr.single_agent_env.unwrapped
+    rng = np.random.default_rng(0)
+    n_pool = 1000
+    global_actions = rng.uniform(-1, 1, (n_pool, raw.action_space.shape[0])).astype(np.float32)
+    dict_actions = [gr.map_global_action_to_local_actions(a) for a in global_actions]
+
+    def raw_step(t: int) -> bool:
+        _, _, terminated, _, _ = raw.step(global_actions[t % n_pool])
+        return terminated or t % 1000 == 999  # raw has no time limit; cut episodes as TimeLimit would
+
+    def pz_step(env) -> Callable[[int], bool]:
+        def step(t: int) -> bool:
+            env.step(dict_actions[t % n_pool])
+            return not env.agents
+
+        return step
+
+    runs = {
+        "raw": (raw_step, lambda: raw.reset(seed=0)),
+        "gr": (pz_step(gr), lambda: gr.reset(seed=0)),
+        "ours": (pz_step(ours), lambda: ours.reset(seed=0)),
+    }
+    best = dict.fromkeys(runs, 0.0)
+    for _ in range(repeats):  # interleave so drifting machine load hits all three alike
+        for key, (step, reset) in runs.items():
+            best[key] = max(best[key], _steps_per_s(step, reset, n_steps))
+    return best["raw"], best["gr"], best["ours"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
+    args = parser.parse_args()
+    print("| scenario | raw env steps/s | gymnasium-robotics steps/s (x raw) | ours steps/s (x raw) |")
+    print("|---|---:|---:|---:|")
+    for name in args.scenarios:
+        raw, gr, ours = bench(name, args.steps, args.repeats)
+        print(f"| {name} | {raw:,.0f} | {gr:,.0f} ({gr / raw:.2f}x) | {ours:,.0f} ({ours / raw:.2f}x) |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

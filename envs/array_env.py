@@ -1,0 +1,213 @@
+"""`ArrayEnv`: any PettingZoo ParallelEnv as one Gymnasium env of per-agent arrays, for SB3 vec envs.
+
+    env = ArrayEnv(make_env("3s5z"))
+    venv = SubprocVecEnv([lambda: ArrayEnv(make_env("3s5z")) for _ in range(8)])
+    obs = venv.reset()          # {"obs": (E, N, D), "state": (E, S), "alive": (E, N), "action_mask": (E, N, A)}
+
+Agents that die stay in the arrays (zero observation, alive 0, only the no-op action 0 allowed), so
+shapes never change and SB3's auto-reset, `terminal_observation` and `TimeLimit.truncated` work as
+for any single-agent env.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from pettingzoo.utils.env import ParallelEnv
+
+
+def _flattener(space: spaces.Space) -> tuple[int, Callable[[Any], np.ndarray]]:
+    """(flat size, obs -> flat float array) for one agent's observation space."""
+    if isinstance(space, spaces.Box):
+        return int(np.prod(space.shape)), np.ravel
+    return spaces.flatdim(space), lambda obs: spaces.flatten(space, obs)
+
+
+class ArrayEnv(gymnasium.Env):
+    """A ParallelEnv with a fixed `possible_agents` list as one Gymnasium env.
+
+    Observation (a `spaces.Dict`):
+        obs (N, D) float32: each agent's observation, flattened and zero-padded to the largest D.
+        state (S,) float32: `parallel_env.state()` if it has one, else the concatenated `obs`.
+        alive (N,) float32: 1 while the agent acts, 0 once it has terminated or left.
+        action_mask (N, A) float32, discrete actions only: `infos[agent]["action_mask"]` when the env
+            gives one, else every action of that agent; a dead agent may only take the no-op 0.
+    Action: `(N, act_dim)` floats (padded to the largest act dim; padded dims are ignored), or
+        `(N,)` ints for discrete action spaces. Actions of dead agents are not passed on.
+    Reward: the team reward, the mean over the agents that reported one this step.
+    terminated: every live agent terminated (or none is left); truncated: any truncation otherwise.
+    Info: the agents' infos merged into one dict, plus `episode = {"r", "l"}` at the episode end and
+        `battle_won` if any agent reported it.
+    """
+
+    def __init__(self, parallel_env: ParallelEnv):
+        self.env = parallel_env
+        self.agents: list[str] = list(parallel_env.possible_agents)
+        self.n_agents = len(self.agents)
+        self.render_mode = getattr(parallel_env, "render_mode", None)
+        self.metadata = {
+            "render_modes": list(parallel_env.metadata.get("render_modes", [])),
+            "render_fps": parallel_env.metadata.get("render_fps"),
+        }
+
+        flat = [_flattener(parallel_env.observation_space(agent)) for agent in self.agents]
+        self._obs_sizes = [size for size, _ in flat]
+        self._flatten = [fn for _, fn in flat]
+        self.obs_dim = max(self._obs_sizes)
+
+        act_spaces = [parallel_env.action_space(agent) for agent in self.agents]
+        self.discrete = all(isinstance(s, spaces.Discrete) for s in act_spaces)
+        if self.discrete:
+            if any(s.start != 0 for s in act_spaces):
+                raise ValueError("ArrayEnv needs Discrete action spaces that start at 0")
+            self._n_actions = np.array([int(s.n) for s in act_spaces])
+            self.n_actions = int(self._n_actions.max())
+            self.action_space = spaces.MultiDiscrete([self.n_actions] * self.n_agents)
+            # Without a mask from the env an agent may take any of its own actions.
+            self._default_mask = (np.arange(self.n_actions) < self._n_actions[:, None]).astype(np.float32)
+            self._dead_mask = np.zeros(self.n_actions, dtype=np.float32)
+            self._dead_mask[0] = 1.0
+        elif all(isinstance(s, spaces.Box) and len(s.shape) == 1 for s in act_spaces):
+            self._act_dims = [s.shape[0] for s in act_spaces]
+            self.act_dim = max(self._act_dims)
+            low = -np.ones((self.n_agents, self.act_dim), dtype=np.float32)
+            high = np.ones((self.n_agents, self.act_dim), dtype=np.float32)
+            for i, s in enumerate(act_spaces):
+                low[i, : s.shape[0]], high[i, : s.shape[0]] = s.low, s.high
+            self.action_space = spaces.Box(low, high, dtype=np.float32)
+            self._act_dtypes = [s.dtype for s in act_spaces]
+        else:
+            raise ValueError("ArrayEnv needs all agents' action spaces to be Discrete or all to be 1-D Box")
+
+        self._has_state = _has_state(parallel_env)
+        if self._has_state:
+            state_space = getattr(parallel_env, "state_space", None)
+            if state_space is not None:
+                self.state_dim = spaces.flatdim(state_space)
+            else:  # a state() without a state_space: measure it once
+                parallel_env.reset()
+                self.state_dim = int(np.size(parallel_env.state()))
+        else:
+            self.state_dim = self.n_agents * self.obs_dim
+
+        obs_spaces = {
+            "obs": spaces.Box(-np.inf, np.inf, (self.n_agents, self.obs_dim), np.float32),
+            "state": spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
+            "alive": spaces.Box(0.0, 1.0, (self.n_agents,), np.float32),
+        }
+        if self.discrete:
+            obs_spaces["action_mask"] = spaces.Box(0.0, 1.0, (self.n_agents, self.n_actions), np.float32)
+        self.observation_space = spaces.Dict(obs_spaces)
+
+        self._alive = np.zeros(self.n_agents, dtype=bool)
+        self._episode_return, self._episode_length = 0.0, 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self._alive = np.array([agent in obs for agent in self.agents])
+        self._episode_return, self._episode_length = 0.0, 0
+        return self._observation(obs, infos), self._merge_infos(infos)
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        live = [agent for agent, alive in zip(self.agents, self._alive) if alive]
+        obs, rewards, terminations, truncations, infos = self.env.step(self._agent_actions(action))
+
+        reward = float(np.mean([rewards[a] for a in rewards])) if rewards else 0.0
+        any_truncated = any(truncations.values())
+        terminated = all(terminations.get(agent, False) for agent in live) or (
+            not self.env.agents and not any_truncated
+        )
+        truncated = any_truncated and not terminated
+        # An agent keeps acting while it has an observation and did not terminate (truncation
+        # ends the episode for everyone, but the final observation is still a live one).
+        self._alive = np.array(
+            [alive and agent in obs and not terminations.get(agent, False) for agent, alive in zip(self.agents, self._alive)]
+        )
+        self._episode_return += reward
+        self._episode_length += 1
+
+        info = self._merge_infos(infos)
+        if terminated or truncated:
+            info["episode"] = {"r": self._episode_return, "l": self._episode_length}
+        return self._observation(obs, infos, live), reward, terminated, truncated, info
+
+    def _observation(self, obs: dict, infos: dict, live: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Arrays for this step; `live` (the agents alive before the step) may report a final obs."""
+        live = self.agents if live is None else live
+        obs_array = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        for i, agent in enumerate(self.agents):
+            if agent in obs and agent in live:
+                obs_array[i, : self._obs_sizes[i]] = self._flatten[i](obs[agent])
+        if self._has_state:
+            state = np.asarray(self.env.state(), dtype=np.float32).ravel()
+        else:
+            state = obs_array.ravel()
+        out = {"obs": obs_array, "state": state, "alive": self._alive.astype(np.float32)}
+        if self.discrete:
+            mask = self._default_mask.copy()
+            for i, agent in enumerate(self.agents):
+                if not self._alive[i]:
+                    mask[i] = self._dead_mask
+                elif "action_mask" in infos.get(agent, {}):
+                    agent_mask = np.asarray(infos[agent]["action_mask"], dtype=np.float32)
+                    mask[i] = 0.0
+                    mask[i, : len(agent_mask)] = agent_mask
+            out["action_mask"] = mask
+            self._mask = mask
+        return out
+
+    def _agent_actions(self, action: np.ndarray) -> dict[str, Any]:
+        """Validate the array action and split it into the live agents' actions."""
+        action = np.asarray(action)
+        if self.discrete:
+            if action.shape != (self.n_agents,):
+                raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents},): one int per agent")
+            actions = {}
+            for i, agent in enumerate(self.agents):
+                if not self._alive[i]:
+                    continue
+                a = action[i]
+                if not np.isfinite(a) or a != int(a):
+                    raise ValueError(f"{agent}: action {a} is not an integer")
+                a = int(a)
+                if not 0 <= a < self.n_actions or self._mask[i, a] == 0:
+                    raise ValueError(f"{agent}: action {a} is not allowed by its action mask")
+                actions[agent] = a
+            return actions
+        if action.shape != (self.n_agents, self.act_dim):
+            raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents}, {self.act_dim})")
+        actions = {}
+        for i, agent in enumerate(self.agents):
+            if not self._alive[i]:
+                continue
+            a = action[i, : self._act_dims[i]].astype(self._act_dtypes[i])
+            if not np.isfinite(a).all():
+                raise ValueError(f"{agent}: action contains NaN or inf: {a}")
+            actions[agent] = a
+        return actions
+
+    def _merge_infos(self, infos: dict) -> dict[str, Any]:
+        """The agents' infos in one flat dict (masks are in the observation, episode stats are ours)."""
+        merged: dict[str, Any] = {}
+        for value in infos.values():
+            if isinstance(value, dict):
+                merged.update(value)
+        merged.pop("action_mask", None)
+        merged.pop("episode", None)
+        return merged
+
+    def render(self) -> Any:
+        return self.env.render()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _has_state(env: ParallelEnv) -> bool:
+    """Whether the env overrides ParallelEnv.state() (the base one raises NotImplementedError)."""
+    state = getattr(type(env), "state", None)
+    return state is not None and state is not ParallelEnv.state
