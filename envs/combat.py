@@ -127,20 +127,42 @@ def _expand(counts: tuple[tuple[str, int], ...] | dict[str, int], side: str) -> 
     return names
 
 
+def _resolve_map(
+    map_name: str | None, allies: dict | None, enemies: dict | None, episode_limit: int | None
+) -> tuple[str, list[str], list[str], int]:
+    """(name, ally types, enemy types, episode limit) of a named map or of custom unit counts."""
+    if map_name is not None:
+        if map_name not in MAPS:
+            raise ValueError(f"unknown combat map {map_name!r}; known: {', '.join(MAPS)}")
+        if allies is not None or enemies is not None:
+            raise ValueError("give either map_name or allies/enemies, not both")
+        spec = MAPS[map_name]
+        limit = spec.episode_limit if episode_limit is None else episode_limit
+        return map_name, _expand(spec.allies, "allies"), _expand(spec.enemies, "enemies"), int(limit)
+    if allies is None or enemies is None or episode_limit is None:
+        raise ValueError("a custom map needs allies, enemies and episode_limit")
+    return "custom", _expand(allies, "allies"), _expand(enemies, "enemies"), int(episode_limit)
+
+
 class CombatEnv(ParallelEnv):
-    """SMAC-like battle of `allies` (the agents) against the built-in AI's `enemies`."""
+    """SMAC-like battle of the allies (the agents) against the built-in AI's enemies, on a map
+    of MAPS or (map_name=None) on unit counts such as
+    `allies={"stalker": 2, "zealot": 3}, enemies={"zealot": 5}, episode_limit=120`.
+    `ticks_per_step` game ticks simulate one agent step (8 / 22.4 s of game time)."""
 
     metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(
         self,
-        allies: list[str],
-        enemies: list[str],
-        episode_limit: int,
-        map_name: str = "custom",
+        map_name: str | None = None,
+        *,
+        allies: dict[str, int] | None = None,
+        enemies: dict[str, int] | None = None,
+        episode_limit: int | None = None,
         render_mode: str | None = None,
         ticks_per_step: int = 8,
     ) -> None:
+        map_name, allies, enemies, episode_limit = _resolve_map(map_name, allies, enemies, episode_limit)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if episode_limit < 1 or ticks_per_step < 1:
@@ -259,7 +281,10 @@ class CombatEnv(ParallelEnv):
             terminations = dict.fromkeys(agents, True)
         else:
             terminations = {agent: alive[index[agent]] == 0.0 for agent in agents}
-        truncations = dict.fromkeys(agents, truncated)
+        if truncated:  # agents that died on the last step were terminated, not truncated
+            truncations = {agent: alive[index[agent]] > 0.0 for agent in agents}
+        else:
+            truncations = dict.fromkeys(agents, False)
         infos = {agent: {"action_mask": masks[index[agent]]} for agent in agents}
         if ended or truncated:
             episode = {"r": self._return, "l": self._steps}
@@ -483,28 +508,6 @@ def focus_fire_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
     return act
 
 
-def combat_env(
-    map_name: str | None = None,
-    *,
-    allies: dict[str, int] | None = None,
-    enemies: dict[str, int] | None = None,
-    episode_limit: int | None = None,
-    render_mode: str | None = None,
-    ticks_per_step: int = 8,
-) -> CombatEnv:
-    """A combat env for a map of MAPS, or (map_name=None) for unit counts such as
-    `allies={"stalker": 2, "zealot": 3}, enemies={"zealot": 5}, episode_limit=120`."""
-    if map_name is not None:
-        if map_name not in MAPS:
-            raise ValueError(f"unknown combat map {map_name!r}; known: {', '.join(MAPS)}")
-        if allies is not None or enemies is not None:
-            raise ValueError("give either map_name or allies/enemies, not both")
-        spec = MAPS[map_name]
-        allies_list, enemies_list = _expand(spec.allies, "allies"), _expand(spec.enemies, "enemies")
-        limit = spec.episode_limit if episode_limit is None else episode_limit
-    else:
-        if allies is None or enemies is None or episode_limit is None:
-            raise ValueError("a custom map needs allies, enemies and episode_limit")
-        allies_list, enemies_list, limit = _expand(allies, "allies"), _expand(enemies, "enemies"), episode_limit
-        map_name = "custom"
-    return CombatEnv(allies_list, enemies_list, limit, map_name, render_mode, ticks_per_step)
+def combat_env(map_name: str | None = None, **kwargs: Any) -> CombatEnv:
+    """The PettingZoo factory: `combat_env("3s5z")`, or see CombatEnv for custom unit counts."""
+    return CombatEnv(map_name, **kwargs)

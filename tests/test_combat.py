@@ -1,0 +1,312 @@
+"""Tests of the SMAC-like combat env (envs/combat.py)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+from envs import _combat_kernels as K
+from envs import make_env
+from envs.combat import MAPS, CombatEnv, combat_env, focus_fire_policy, random_policy, write_gif
+
+# map: (n_agents, n_enemies, n_actions, obs size, state size, episode limit); SMAC's numbers.
+SMAC_SIZES = {
+    "3m": (3, 3, 9, 30, 48, 60),
+    "8m": (8, 8, 14, 80, 168, 120),
+    "2s3z": (5, 5, 11, 80, 120, 120),
+    "3s5z": (8, 8, 14, 128, 216, 150),
+    "1c3s5z": (9, 9, 15, 162, 270, 180),
+    "3s5z_vs_3s6z": (8, 9, 15, 136, 230, 170),
+    "MMM": (10, 10, 16, 160, 290, 150),
+    "MMM2": (10, 12, 18, 176, 322, 180),
+}
+
+
+class LegalSamplingEnv(CombatEnv):
+    """PettingZoo's API and seed tests sample actions from `action_space(agent)`, ignoring the
+    masks, and our env raises on illegal actions; map each sample onto a legal action
+    (deterministically, so the seed test still compares like with like)."""
+
+    def step(self, actions: dict) -> tuple:
+        masks = self.action_masks()
+        legal_actions = {}
+        for agent, action in actions.items():
+            legal = np.flatnonzero(masks[self.possible_agents.index(agent)])
+            legal_actions[agent] = action if action in legal else legal[action % len(legal)]
+        return super().step(legal_actions)
+
+
+def play(env: CombatEnv, policy, seed: int) -> dict:
+    """One episode; returns the final info of an agent."""
+    obs, infos = env.reset(seed=seed)
+    while env.agents:
+        obs, _, _, _, infos = env.step(policy(obs, infos))
+    return next(iter(infos.values()))
+
+
+# --- sizes and API ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("map_name", list(SMAC_SIZES))
+def test_smac_sizes(map_name: str) -> None:
+    n_agents, n_enemies, n_actions, obs_size, state_size, limit = SMAC_SIZES[map_name]
+    env = make_env(map_name)
+    assert isinstance(env, CombatEnv)
+    obs, infos = env.reset(seed=0)
+    assert env.possible_agents == [f"agent_{i}" for i in range(n_agents)] == list(obs)
+    assert env.n_enemies == n_enemies and env.episode_limit == limit
+    for agent in env.possible_agents:
+        assert env.action_space(agent).n == n_actions
+        assert env.observation_space(agent).shape == (obs_size,)
+        assert obs[agent].shape == (obs_size,) and obs[agent].dtype == np.float32
+        assert infos[agent]["action_mask"].shape == (n_actions,)
+    assert env.state().shape == env.state_space.shape == (state_size,)
+    assert env.state().dtype == np.float32
+    assert len(env.unit_types) == n_agents
+
+
+def test_every_map_is_tested() -> None:
+    assert set(SMAC_SIZES) == set(MAPS)
+
+
+@pytest.mark.parametrize("map_name", list(SMAC_SIZES))
+def test_pettingzoo_api_and_seed(map_name: str) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parallel_api_test(LegalSamplingEnv(map_name), num_cycles=300)
+        parallel_seed_test(lambda: LegalSamplingEnv(map_name))
+    messages = [str(w.message) for w in caught if "agent" in str(w.message).lower()]
+    assert not messages, messages
+
+
+def test_seed_fixes_the_episode_and_jitters_the_start() -> None:
+    env = combat_env("2s3z")
+    policy_seed = 3
+    infos = [play(env, random_policy(np.random.default_rng(policy_seed)), seed) for seed in (5, 5)]
+    assert infos[0]["episode"] == infos[1]["episode"]
+    starts = []
+    for seed in (1, 2):
+        env.reset(seed=seed)
+        starts.append(env._units[:, [K.X, K.Y]].copy())
+    assert not np.allclose(starts[0], starts[1])
+
+
+def test_unit_types_and_type_one_hot() -> None:
+    env = combat_env("2s3z")
+    obs, _ = env.reset(seed=0)
+    assert env.unit_types == ["stalker"] * 2 + ["zealot"] * 3
+    own_type = np.stack([obs[a][-2:] for a in env.possible_agents])  # own [hp, shield, stalker, zealot]
+    np.testing.assert_array_equal(own_type, [[1, 0], [1, 0], [0, 1], [0, 1], [0, 1]])
+
+
+def test_custom_map() -> None:
+    env = combat_env(allies={"stalker": 1, "medivac": 1}, enemies={"zealot": 2}, episode_limit=7)
+    obs, infos = env.reset(seed=0)
+    assert env.unit_types == ["stalker", "medivac"]
+    # obs: 4 + 2 enemies * (5 + shield + 3 types) + 1 ally * (5 + shield + 3) + (1 + shield + 3)
+    assert env.obs_size == 4 + 2 * 9 + 9 + 5 == obs["agent_0"].size
+    # state: allies (4 + 1 + 3) * 2 + enemies (3 + 1 + 3) * 2 + last actions 2 * 8
+    assert env.state_size == 16 + 14 + 16 == env.state().size
+    with pytest.raises(ValueError, match="unknown unit type"):
+        combat_env(allies={"dragoon": 1}, enemies={"zealot": 1}, episode_limit=5)
+    with pytest.raises(ValueError, match="needs allies"):
+        combat_env(allies={"zealot": 1})
+
+
+# --- episode ends --------------------------------------------------------------------------------
+def test_truncation_at_the_limit() -> None:
+    env = combat_env(allies={"stalker": 1}, enemies={"stalker": 1}, episode_limit=3)
+    env.reset(seed=0)
+    for step in range(3):
+        obs, rewards, terms, truncs, infos = env.step({"agent_0": 1})
+    assert truncs == {"agent_0": True} and terms == {"agent_0": False}
+    assert infos["agent_0"]["battle_won"] is False
+    assert infos["agent_0"]["episode"]["l"] == 3
+    assert env.agents == []
+    with pytest.raises(ValueError, match="reset"):
+        env.step({"agent_0": 1})
+
+
+def test_win_gives_the_full_return() -> None:
+    """Three stalkers kill one marine: damage + kill + win bonus sum to the maximum return 20."""
+    env = combat_env(allies={"stalker": 3}, enemies={"marine": 1}, episode_limit=100)
+    obs, infos = env.reset(seed=0)
+    total = 0.0
+    while env.agents:
+        actions = {}
+        for agent in env.agents:
+            mask = infos[agent]["action_mask"]
+            actions[agent] = 6 if mask[6] else 4  # attack when in range, else walk east
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        assert len(set(rewards.values())) == 1  # shared team reward
+        total += rewards["agent_0"]
+    info = infos["agent_0"]
+    assert info["battle_won"] is True and all(terms.values())
+    assert info["episode"]["r"] == pytest.approx(total) == pytest.approx(20.0)
+
+
+def test_dead_agent_is_terminated_and_removed() -> None:
+    env = combat_env(allies={"marine": 2}, enemies={"stalker": 3}, episode_limit=100)
+    obs, infos = env.reset(seed=0)
+    while len(env.agents) == 2:
+        before = set(env.agents)
+        obs, rewards, terms, truncs, infos = env.step({a: 1 for a in env.agents})
+        assert set(obs) == set(rewards) == set(terms) == set(infos) == before
+    if env.agents:  # one marine died, the other lives on
+        dead = (before - set(env.agents)).pop()
+        assert terms[dead] and not np.any(obs[dead])
+        np.testing.assert_array_equal(infos[dead]["action_mask"], [1] + [0] * 8)
+        with pytest.raises(ValueError, match=f"{dead}.*dead"):
+            env.step({env.agents[0]: 1, dead: 1})
+        env.step({env.agents[0]: 1, dead: 0})  # no-op for the dead is accepted
+
+
+# --- bad input -----------------------------------------------------------------------------------
+def test_bad_input_raises_value_error() -> None:
+    with pytest.raises(ValueError, match="unknown combat map 'nope'"):
+        combat_env("nope")
+    with pytest.raises(ValueError, match="unknown env"):
+        make_env("4m")
+    env = combat_env("3m")
+    _, infos = env.reset(seed=0)
+    assert infos["agent_0"]["action_mask"][6] == 0  # enemies start out of range
+    ok = {a: 1 for a in env.agents}
+    with pytest.raises(ValueError, match=r"action 6 for agent 'agent_0': unavailable"):
+        env.step({**ok, "agent_0": 6})
+    with pytest.raises(ValueError, match=r"action 0 for agent 'agent_1': no-op is only legal for dead"):
+        env.step({**ok, "agent_1": 0})
+    with pytest.raises(ValueError, match=r"action 99 for agent 'agent_2': out of range"):
+        env.step({**ok, "agent_2": 99})
+    with pytest.raises(ValueError, match=r"agent 'agent_2': no action given"):
+        env.step({"agent_0": 1, "agent_1": 1})
+    with pytest.raises(ValueError, match=r"action 1 for unknown agent 'agent_7'"):
+        env.step({**ok, "agent_7": 1})
+    with pytest.raises(ValueError, match="unknown agent"):
+        env.action_space("enemy_0")
+    env.step(ok)  # the failed calls changed nothing
+
+
+# --- properties over seeds and random legal play ------------------------------------------------
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(map_name=st.sampled_from(list(MAPS)), seed=st.integers(0, 2**31 - 1), limit=st.integers(1, 60))
+def test_invariants_under_random_legal_play(map_name: str, seed: int, limit: int) -> None:
+    env = combat_env(map_name, episode_limit=limit)
+    rng = np.random.default_rng(seed)
+    obs, infos = env.reset(seed=seed)
+    units = env._units
+    dead_rows: dict[int, np.ndarray] = {}
+    steps = 0
+    while env.agents:
+        actions = {a: int(rng.choice(np.flatnonzero(infos[a]["action_mask"]))) for a in env.agents}
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        steps += 1
+        assert steps <= limit
+        assert np.all((units[:, K.HP] >= 0) & (units[:, K.HP] <= units[:, K.HP_MAX]))
+        assert np.all((units[:, K.SHIELD] >= 0) & (units[:, K.SHIELD] <= units[:, K.SHIELD_MAX]))
+        assert np.all((units[:, [K.X, K.Y]] >= 0) & (units[:, [K.X, K.Y]] <= 32))
+        for u, row in dead_rows.items():  # dead units never act (nor heal, move or come back)
+            np.testing.assert_array_equal(units[u], row)
+        for u in np.flatnonzero(units[:, K.ALIVE] == 0):
+            dead_rows.setdefault(int(u), units[u].copy())
+            assert units[u, K.HP] == 0
+        masks = env.action_masks()
+        dead = units[: env.n_allies, K.ALIVE] == 0
+        assert np.all(masks[dead, 0] == 1) and not np.any(masks[dead, 1:])
+        assert not np.any(masks[~dead, 0]) and np.all(masks[~dead, 1])
+        for agent, o in obs.items():
+            assert np.all(np.isfinite(o)) and np.all(np.abs(o) <= 1)
+            np.testing.assert_array_equal(infos[agent]["action_mask"], masks[env.possible_agents.index(agent)])
+        state = env.state()
+        assert np.all(np.isfinite(state)) and np.all(np.abs(state) <= 1)
+        assert len(set(rewards.values())) == 1 and next(iter(rewards.values())) >= 0
+    info = next(iter(infos.values()))
+    assert info["episode"]["l"] == steps
+    assert any(truncs.values()) == (steps == limit and not all(terms.values()))
+
+
+# --- mechanics -----------------------------------------------------------------------------------
+def duel(attacker: str, victim: str) -> tuple[CombatEnv, np.ndarray]:
+    """A 1v1 env whose unit table the test edits by hand (row 0 ally, row 1 enemy)."""
+    env = combat_env(allies={attacker: 1}, enemies={victim: 1}, episode_limit=10)
+    env.reset(seed=0)
+    return env, env._units
+
+
+def test_shields_absorb_first_then_armour() -> None:
+    _, units = duel("stalker", "zealot")
+    K._damage(units, 0, 1)  # 13 damage, all into the zealot's 50 shields
+    assert (units[1, K.SHIELD], units[1, K.HP]) == (37, 100)
+    units[1, K.SHIELD] = 5
+    K._damage(units, 0, 1)  # 5 shield, then 8 - 1 armour to hp
+    assert (units[1, K.SHIELD], units[1, K.HP]) == (0, 93)
+
+
+def test_bonus_damage_and_double_hits() -> None:
+    _, units = duel("marauder", "stalker")
+    K._fire(units, 0, 1)  # 10 + 10 vs armoured
+    assert units[1, K.SHIELD] == 60
+    _, units = duel("zealot", "marine")
+    K._fire(units, 0, 1)  # two hits of 8, marine has no armour
+    assert units[1, K.HP] == 45 - 16 and units[0, K.COOLDOWN_LEFT] == pytest.approx(0.86)
+
+
+def test_colossus_splash_hits_units_beside_the_target() -> None:
+    env = combat_env(allies={"colossus": 1}, enemies={"zealot": 3}, episode_limit=10)
+    env.reset(seed=0)
+    units = env._units
+    units[0, [K.X, K.Y]] = (10, 10)
+    units[1:, K.X] = 15
+    units[1:, K.Y] = (10, 11, 14)  # target, beside it on the beam line, far away
+    K._fire(units, 0, 1)
+    lost = 50 - units[1:, K.SHIELD]
+    assert lost[0] == lost[1] == 30 and lost[2] == 0  # 2 hits of 10 + 5 vs light
+
+
+def test_medivac_heals_and_spends_energy() -> None:
+    env = combat_env(allies={"medivac": 1, "marine": 1}, enemies={"marine": 2}, episode_limit=10)
+    env.reset(seed=0)
+    units = env._units
+    units[1, K.HP] = 20
+    units[0, [K.X, K.Y]] = units[1, [K.X, K.Y]] + (1.0, 0.0)
+    units[0, K.ORDER], units[0, K.TARGET] = K.HEAL, 1
+    K._act(units, 0, 1.0)
+    assert units[1, K.HP] == pytest.approx(29) and units[0, K.ENERGY] == pytest.approx(200 - 3)
+
+
+def test_shields_regenerate_after_ten_seconds() -> None:
+    _, units = duel("stalker", "stalker")
+    units[0, K.SHIELD] = 10
+    units[0, K.SINCE_HIT] = 0
+    K._regenerate(units, 0, 9.0)
+    assert units[0, K.SHIELD] == 10
+    K._regenerate(units, 0, 1.0)
+    assert units[0, K.SHIELD] == 12
+
+
+# --- baselines and rendering ---------------------------------------------------------------------
+@pytest.mark.parametrize("map_name", ["3m", "2s3z"])
+def test_focus_fire_beats_random(map_name: str) -> None:
+    n = 40
+    env = combat_env(map_name)
+    scripted = np.mean([play(env, focus_fire_policy(env), seed)["battle_won"] for seed in range(n)])
+    rng = np.random.default_rng(0)
+    rand = np.mean([play(env, random_policy(rng), seed)["battle_won"] for seed in range(n)])
+    print(f"{map_name}: focus fire wins {scripted:.0%}, random wins {rand:.0%} of {n}")
+    assert scripted >= rand + 0.25
+
+
+def test_render_and_gif(tmp_path) -> None:
+    env = combat_env("MMM", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (384, 384, 3) and frame.dtype == np.uint8
+    colours = {tuple(c) for c in frame.reshape(-1, 3)[::7]}
+    assert (40, 110, 230) in colours and (220, 60, 50) in colours  # both teams drawn
+    assert combat_env("3m").render() is None
+    path = tmp_path / "3m.gif"
+    env = combat_env("3m", render_mode="rgb_array")
+    n_frames = write_gif(env, focus_fire_policy(env), str(path), seed=0)
+    assert path.stat().st_size > 0 and n_frames >= 2
