@@ -277,15 +277,26 @@ def _act(units: np.ndarray, u: int, dt: float) -> None:
             return
         order = STOP  # target died: the unit idles and auto-attacks like after a stop
     elif order == ATTACK_MOVE:
-        t = _nearest_target(units, u, SIGHT_RANGE, False)
+        # Keep the acquired target while it is alive and in sight (as SC2 units do), else pick
+        # the nearest one in sight; this also saves a search over all units every tick.
+        t = int(units[u, TARGET])
+        if t < 0 or not _can_target(units, u, t) or _distance(units, u, t) > SIGHT_RANGE:
+            t = _nearest_target(units, u, SIGHT_RANGE, False)
+            units[u, TARGET] = t
         if t >= 0:
             _attack_or_approach(units, u, t, dt)
         else:
             _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
         return
-    # STOP: hold position, shoot the nearest enemy already in weapon range.
-    t = _nearest_target(units, u, 0.0, True)
-    if t >= 0 and units[u, COOLDOWN_LEFT] <= 0.0:
+    # STOP: hold position and, when the weapon is ready, shoot the acquired target if it is still
+    # in range, else the nearest enemy in range.
+    if units[u, COOLDOWN_LEFT] > 0.0:
+        return
+    t = int(units[u, TARGET])
+    if t < 0 or not _can_target(units, u, t) or not _in_weapon_range(units, u, t):
+        t = _nearest_target(units, u, 0.0, True)
+        units[u, TARGET] = t
+    if t >= 0:
         _fire(units, u, t)
 
 
@@ -541,3 +552,25 @@ def fill_state(
         for a in range(n_actions):
             state[k] = last_actions[i, a]
             k += 1
+
+
+@njit(cache=True)
+def advance(
+    units: np.ndarray, actions: np.ndarray, n_ticks: int, dt: float, width: float, height: float,
+    last_actions: np.ndarray,
+) -> tuple[float, int]:
+    """One agent step for legal `actions`: (unscaled reward without the win bonus, outcome)."""
+    n_allies = actions.shape[0]
+    give_orders(units, actions, width, height, last_actions)
+    reward = simulate(units, n_allies, n_ticks, dt, width, height)
+    return reward, outcome(units, n_allies)
+
+
+@njit(cache=True)
+def observe(
+    units: np.ndarray, n_allies: int, ally_shield: int, enemy_shield: int, type_bits: int,
+    width: float, height: float, masks: np.ndarray, obs: np.ndarray,
+) -> None:
+    """Fill the action masks, then the observations (which include the attack bits)."""
+    fill_masks(units, n_allies, width, height, masks)
+    fill_obs(units, n_allies, ally_shield, enemy_shield, type_bits, masks, obs)

@@ -179,6 +179,7 @@ class CombatEnv(ParallelEnv):
             raise ValueError("a medivac heals ally k with action 6+k, so there may be no more allies than enemies")
         self.possible_agents = [f"agent_{i}" for i in range(self.n_allies)]
         self.agents: list[str] = []
+        self._rows: list[int] = []  # unit rows of self.agents
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
 
         # SMAC's feature sizes: one-hot unit types only when the map has more than one type,
@@ -250,7 +251,7 @@ class CombatEnv(ParallelEnv):
         self._last_actions[:] = 0.0
         self._steps = 0
         self._return = 0.0
-        self.agents = self.possible_agents[:]
+        self._set_live(list(range(self.n_allies)))
         obs, masks = self._observe()
         infos = {agent: {"action_mask": masks[i]} for i, agent in enumerate(self.agents)}
         return {agent: obs[i] for i, agent in enumerate(self.agents)}, infos
@@ -260,10 +261,9 @@ class CombatEnv(ParallelEnv):
         if not self.agents:
             raise ValueError("step() called with no live agents: the episode is over, call reset()")
         acts = self._parse_actions(actions)
-        units = self._units
-        K.give_orders(units, acts, ARENA_SIZE, ARENA_SIZE, self._last_actions)
-        reward = K.simulate(units, self.n_allies, self.ticks_per_step, self._dt, ARENA_SIZE, ARENA_SIZE)
-        result = K.outcome(units, self.n_allies)
+        reward, result = K.advance(
+            self._units, acts, self.ticks_per_step, self._dt, ARENA_SIZE, ARENA_SIZE, self._last_actions
+        )
         if result == K.WON:
             reward += REWARD_WIN
         reward *= self._reward_scale
@@ -271,30 +271,37 @@ class CombatEnv(ParallelEnv):
         self._return += reward
         obs, masks = self._observe()
 
-        agents = self.agents
-        index = self._index
-        alive = units[: self.n_allies, K.ALIVE].tolist()
+        # The returned dicts cover the agents alive before this step (PettingZoo convention).
+        # Plain lists and comprehensions: iterating numpy arrays here costs more than the kernels.
+        agents, rows = self.agents, self._rows
+        alive_rows = self._units[: self.n_allies, K.ALIVE].tolist()
+        alive = [alive_rows[row] > 0.0 for row in rows]
         ended = result != K.RUNNING
         truncated = not ended and self._steps >= self.episode_limit
         rewards = dict.fromkeys(agents, reward)
         if ended:
             terminations = dict.fromkeys(agents, True)
         else:
-            terminations = {agent: alive[index[agent]] == 0.0 for agent in agents}
+            terminations = {agent: not live for agent, live in zip(agents, alive)}
         if truncated:  # agents that died on the last step were terminated, not truncated
-            truncations = {agent: alive[index[agent]] > 0.0 for agent in agents}
+            truncations = dict(zip(agents, alive))
         else:
             truncations = dict.fromkeys(agents, False)
-        infos = {agent: {"action_mask": masks[index[agent]]} for agent in agents}
+        infos = {agent: {"action_mask": masks[row]} for agent, row in zip(agents, rows)}
+        observations = {agent: obs[row] for agent, row in zip(agents, rows)}
         if ended or truncated:
             episode = {"r": self._return, "l": self._steps}
             for info in infos.values():
                 info["battle_won"] = result == K.WON
                 info["episode"] = episode
-            self.agents = []
+            self._set_live([])
         elif not all(alive):
-            self.agents = [agent for agent in agents if alive[index[agent]]]
-        return {agent: obs[index[agent]] for agent in agents}, rewards, terminations, truncations, infos
+            self._set_live([row for row, live in zip(rows, alive) if live])
+        return observations, rewards, terminations, truncations, infos
+
+    def _set_live(self, rows: list[int]) -> None:
+        self._rows = rows
+        self.agents = [self.possible_agents[row] for row in rows]
 
     def state(self) -> np.ndarray:
         """SMAC's global state, float32 of shape (state_size,)."""
@@ -316,10 +323,10 @@ class CombatEnv(ParallelEnv):
     def _observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Fresh obs and mask arrays (callers may keep them), masks also kept for validation."""
         masks = np.empty((self.n_allies, self.n_actions), np.int8)
-        K.fill_masks(self._units, self.n_allies, ARENA_SIZE, ARENA_SIZE, masks)
         obs = np.empty((self.n_allies, self.obs_size), np.float32)
-        K.fill_obs(
-            self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits, masks, obs
+        K.observe(
+            self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits,
+            ARENA_SIZE, ARENA_SIZE, masks, obs,
         )
         self._masks = masks
         return obs, masks
