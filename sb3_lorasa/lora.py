@@ -137,11 +137,20 @@ class AgentLinear(nn.Module):
 
     def agent_weight(self) -> torch.Tensor:
         """The weight each agent effectively uses, shape `(n_agents, out, in)`."""
-        weight = self.weight[self.group_of_agent]
-        return weight + self.delta_weight() if self.lora_A is not None else weight
+        if self.n_groups == 1:  # a broadcast view is cheaper than gathering N copies
+            base = self.weight[0].expand(self.n_agents, -1, -1)
+        else:
+            base = self.weight[self.group_of_agent]
+        if self.lora_A is None:
+            return base
+        return torch.baddbmm(base, self.lora_B, self.lora_A, alpha=self.scaling)  # W[g(i)] + s B_i A_i
 
     def agent_bias(self) -> torch.Tensor | None:
-        return None if self.bias is None else self.bias[self.group_of_agent]
+        if self.bias is None:
+            return None
+        if self.n_groups == 1:
+            return self.bias[0].expand(self.n_agents, -1)
+        return self.bias[self.group_of_agent]
 
     def effective_params(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """`(weight, bias)` to apply with `apply_agent_linear`; shared layers keep a 2-D weight.
@@ -175,9 +184,11 @@ def apply_agent_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
     n_agents, out_features, in_features = weight.shape
     lead = x.shape[:-2]
     rows = x.reshape(-1, n_agents, in_features).transpose(0, 1)  # (N, M, in)
-    y = torch.bmm(rows, weight.transpose(1, 2)).transpose(0, 1)  # (M, N, out)
-    if bias is not None:
-        y = y + bias
+    if bias is None:
+        y = torch.bmm(rows, weight.transpose(1, 2))
+    else:
+        y = torch.baddbmm(bias.unsqueeze(1), rows, weight.transpose(1, 2))  # (N, M, out)
+    y = y.transpose(0, 1)
     return y.reshape(*lead, n_agents, out_features)
 
 
