@@ -3,8 +3,10 @@
     env = combat_env("3s5z")                                   # one of MAPS
     env = combat_env(allies={"stalker": 2, "zealot": 1},       # or any unit counts
                      enemies={"zealot": 4}, episode_limit=100)
+    envs.register("2s1z_vs_4z", lambda **kw: combat_env(allies=..., enemies=..., episode_limit=100, **kw))
     obs, infos = env.reset(seed=0)
     mask = infos["agent_0"]["action_mask"]                    # int8, 1 = legal
+    env.unit_types                                             # ["stalker", "stalker", "zealot"]
 
 It keeps what makes SMAC a test of heterogeneous roles: unit types (stalker, zealot, colossus,
 marine, marauder, medivac) with their hp, shields, armour, damage, bonus damage, cooldowns and
@@ -29,7 +31,6 @@ at the end of an episode (win, loss, draw or time limit) every agent in that ste
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -108,7 +109,8 @@ ARENA_SIZE = 32.0
 START_GAP = 14.0  # distance between the two armies' centres at the start (beyond sight range)
 FORMATION_SPACING = 1.5
 FORMATION_ROWS = 5
-START_JITTER = 0.5  # per-unit uniform jitter of the start positions, and the army's y offset
+UNIT_JITTER = 0.5  # start positions: uniform per-unit jitter in [-0.5, 0.5] on x and y ...
+ARMY_JITTER = 1.0  # ... plus a jitter of the whole army's y in [-1, 1]
 GAME_SECONDS_PER_STEP = 8 / 22.4  # SMAC: 8 game loops per agent step, 22.4 loops per second
 REWARD_DEATH = 10.0
 REWARD_WIN = 200.0
@@ -175,7 +177,7 @@ class CombatEnv(ParallelEnv):
         self.enemy_unit_types = list(enemies)
         self.n_allies, self.n_enemies = len(allies), len(enemies)
         self.n_actions = K.N_ACTIONS_NO_ATTACK + self.n_enemies
-        if any(UNIT_TYPES[t].healer for t in allies) and self.n_allies > self.n_actions - K.N_ACTIONS_NO_ATTACK:
+        if any(UNIT_TYPES[t].healer for t in allies) and self.n_allies > self.n_enemies:
             raise ValueError("a medivac heals ally k with action 6+k, so there may be no more allies than enemies")
         self.possible_agents = [f"agent_{i}" for i in range(self.n_allies)]
         self.agents: list[str] = []
@@ -190,7 +192,8 @@ class CombatEnv(ParallelEnv):
         self.enemy_shield_bits = int(any(UNIT_TYPES[t].shield > 0 for t in enemies))
         enemy_feats = 5 + self.enemy_shield_bits + self.type_bits
         ally_feats = 5 + self.ally_shield_bits + self.type_bits
-        self.obs_size = 4 + self.n_enemies * enemy_feats + (self.n_allies - 1) * ally_feats + ally_feats - 4
+        own_feats = 1 + self.ally_shield_bits + self.type_bits
+        self.obs_size = 4 + self.n_enemies * enemy_feats + (self.n_allies - 1) * ally_feats + own_feats
         self.state_size = (
             self.n_allies * (4 + self.ally_shield_bits + self.type_bits)
             + self.n_enemies * (3 + self.enemy_shield_bits + self.type_bits)
@@ -212,13 +215,13 @@ class CombatEnv(ParallelEnv):
         self._return = 0.0
 
     # --- spaces -----------------------------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
+        """The same Box object for every agent (PettingZoo checks identity)."""
         self._check_agent(agent)
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Discrete:
+        """The same Discrete(n_actions) object for every agent."""
         self._check_agent(agent)
         return self._action_space
 
@@ -366,9 +369,8 @@ class CombatEnv(ParallelEnv):
         col = i // FORMATION_ROWS
         xs = x + backward * (col - 0.5 * (n_cols - 1)) * FORMATION_SPACING
         ys = y + (i % FORMATION_ROWS - 0.5 * (rows - 1)) * FORMATION_SPACING
-        ys = ys + self._rng.uniform(-START_JITTER, START_JITTER) * 2.0
-        xy = np.stack([xs, ys], axis=1) + self._rng.uniform(-START_JITTER, START_JITTER, (n, 2))
-        return xy
+        ys = ys + self._rng.uniform(-ARMY_JITTER, ARMY_JITTER)
+        return np.stack([xs, ys], axis=1) + self._rng.uniform(-UNIT_JITTER, UNIT_JITTER, (n, 2))
 
     def _stat_table(self, names: list[str], map_types: list[str]) -> np.ndarray:
         table = np.zeros((len(names), K.N_COLUMNS))
@@ -391,7 +393,7 @@ class CombatEnv(ParallelEnv):
         health bar (green) and shield bar (cyan) above each live unit."""
         if self.render_mode is None:
             return None
-        return render_frame(self._units, self.n_allies, ARENA_SIZE)
+        return render_frame(self._units, self.unit_types + self.enemy_unit_types, self.n_allies, ARENA_SIZE)
 
 
 # --- drawing (numpy only) -----------------------------------------------------------------------
@@ -400,7 +402,6 @@ _TYPE_COLOURS = {
     "stalker": (250, 220, 70), "zealot": (250, 150, 40), "colossus": (170, 90, 230),
     "marine": (90, 220, 90), "marauder": (30, 140, 60), "medivac": (255, 255, 255),
 }
-_TYPE_BY_STATS = {(t.hp, t.shield, t.speed): name for name, t in UNIT_TYPES.items()}
 
 
 def _disc(frame: np.ndarray, cx: float, cy: float, r: float, colour: tuple | np.ndarray) -> None:
@@ -420,7 +421,9 @@ def _bar(frame: np.ndarray, x0: float, y: float, width: float, frac: float, colo
     frame[ya:yb, xa:max(xa, min(int(x0 + width * frac), w))] = colour
 
 
-def render_frame(units: np.ndarray, n_allies: int, arena: float, scale: int = 12) -> np.ndarray:
+def render_frame(
+    units: np.ndarray, type_names: list[str], n_allies: int, arena: float, scale: int = 12
+) -> np.ndarray:
     """Draw the unit table (see `_combat_kernels`) as an RGB frame, y axis pointing up."""
     size = int(arena * scale)
     frame = np.full((size, size, 3), 235, np.uint8)
@@ -430,9 +433,8 @@ def render_frame(units: np.ndarray, n_allies: int, arena: float, scale: int = 12
         row = units[u]
         cx, cy = row[K.X] * scale, size - row[K.Y] * scale
         r = max(row[K.RADIUS] * scale, 3.0)
-        name = _TYPE_BY_STATS[(row[K.HP_MAX], row[K.SHIELD_MAX], row[K.SPEED])]
         _disc(frame, cx, cy, r, _TEAM_COLOURS[int(u >= n_allies)])
-        _disc(frame, cx, cy, 0.5 * r, _TYPE_COLOURS[name])
+        _disc(frame, cx, cy, 0.5 * r, _TYPE_COLOURS[type_names[u]])
         _bar(frame, cx - r, cy - r - 4, 2 * r, row[K.HP] / row[K.HP_MAX], (40, 200, 40))
         if row[K.SHIELD_MAX] > 0:
             _bar(frame, cx - r, cy - r - 7, 2 * r, row[K.SHIELD] / row[K.SHIELD_MAX], (40, 200, 230))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from envs import _combat_kernels as K
-from envs import make_env
+from envs import COMBAT_MAPS, make_env
 from envs.combat import MAPS, CombatEnv, combat_env, focus_fire_policy, random_policy, write_gif
 
 # map: (n_agents, n_enemies, n_actions, obs size, state size, episode limit); SMAC's numbers.
@@ -69,7 +69,7 @@ def test_smac_sizes(map_name: str) -> None:
 
 
 def test_every_map_is_tested() -> None:
-    assert set(SMAC_SIZES) == set(MAPS)
+    assert set(SMAC_SIZES) == set(MAPS) == set(COMBAT_MAPS)
 
 
 @pytest.mark.parametrize("map_name", list(SMAC_SIZES))
