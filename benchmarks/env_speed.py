@@ -1,9 +1,11 @@
 """Steps/s of each MaMuJoCo scenario: raw single-agent env vs gymnasium-robotics vs ours, in one run.
 
-    python benchmarks/env_speed.py [--steps 5000] [--repeats 3]
+    python benchmarks/env_speed.py [--steps 1000] [--repeats 10]
 
-All three step the same pre-drawn random actions (drawing them is not timed), reset on episode end,
-and the best of `--repeats` timings is kept to damp noise from other processes. Prints a markdown table.
+All three step the same pre-drawn random actions from the same seed (drawing them is not timed) and
+reset on episode end (timed). They run in turns, `--repeats` short runs each, and the best run of
+each is kept: on a shared machine, the best of many short runs is the least disturbed measurement.
+Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def bench(name: str, n_steps: int, repeats: int) -> tuple[float, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=5000)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     args = parser.parse_args()
     print("| scenario | raw env steps/s | gymnasium-robotics steps/s (x raw) | ours steps/s (x raw) |")

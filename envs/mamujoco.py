@@ -153,7 +153,7 @@ class MaMuJoCoEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.single_agent_env = ref.single_agent_env
         self._env = ref.single_agent_env.unwrapped  # the wrappers' checks cost ~10% on HalfCheetah
-        self._max_steps = _time_limit(ref.single_agent_env)
+        self._max_steps = _time_limit(ref.single_agent_env) or math.inf
         self.metadata = {**self.metadata, "render_fps": self._env.metadata.get("render_fps")}
         n_agents = len(self.possible_agents)
         n_state = self._env.observation_space.shape[0]
@@ -164,7 +164,8 @@ class MaMuJoCoEnv(ParallelEnv):
         act_ids = np.array([node.act_ids for part in ref.agent_action_partitions for node in part], dtype=np.int64)
         self._n_act = self._env.action_space.shape[0]
         assert sorted(act_ids) == list(range(self._n_act)), "each actuator must belong to exactly one agent"
-        self._act_order = np.argsort(act_ids)  # global_action = concatenated agent actions[_act_order]
+        order = np.argsort(act_ids)  # global action = concatenated agent actions[order]
+        self._act_order = None if (order == np.arange(self._n_act)).all() else order
         low, high = self._env.action_space.low, self._env.action_space.high
         self.action_spaces = {
             agent: gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
@@ -230,6 +231,8 @@ class MaMuJoCoEnv(ParallelEnv):
         remap[kept] = np.arange(len(kept))
         self._idx = remap[idx]
         self._sources = [getattr(data, f).reshape(-1) for f in self._fields] + [np.array([0.0, 1.0])]
+        sizes = {s.stop - s.start for s in self._slices}
+        self._rows = (n_agents, sizes.pop()) if len(sizes) == 1 and not self._slow_agents else None
 
         self.observation_spaces = {
             agent: gymnasium.spaces.Box(-np.inf, np.inf, (s.stop - s.start,), np.float64)
@@ -252,9 +255,11 @@ class MaMuJoCoEnv(ParallelEnv):
     def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
         parts = self._sources  # views of the MuJoCo data fields, then the constants
         src = np.concatenate([state, *parts] if self._use_state else parts)
-        flat = src.take(self._idx)
+        flat = src[self._idx]
         if self._clip is not None:
             np.clip(flat, *self._clip, out=flat)
+        if self._rows is not None:  # equal sizes: row views are the cheapest split
+            return dict(zip(self.possible_agents, flat.reshape(self._rows)))
         for i, builder in self._slow_agents:
             s = self._slices[i]
             obs = builder(self._env.data)
@@ -281,7 +286,7 @@ class MaMuJoCoEnv(ParallelEnv):
         # so a non-finite result only triggers the exact per-agent check.
         if sizes != self._act_sizes or flat.shape != (self._n_act,) or not math.isfinite(flat.dot(flat)):
             self._check_actions(actions)
-        return flat[self._act_order]
+        return flat if self._act_order is None else flat[self._act_order]
 
     def _check_actions(self, actions: dict[str, Any]) -> None:
         """Raise ValueError naming the first agent whose action is missing, misshapen or not finite."""
@@ -299,14 +304,14 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset() first")
+            raise ValueError("step() called after the episode ended; call reset() first")
         self._state, reward, terminated, truncated, info = self._env.step(self._global_action(actions))
         self._steps += 1
         self._return += reward
-        truncated = truncated or (self._max_steps is not None and self._steps >= self._max_steps)
+        truncated = truncated or self._steps >= self._max_steps
         agents = self.possible_agents
         if terminated or truncated:
-            info = {**info, "episode": {"r": self._return, "l": self._steps}}
+            info = {**info, "episode": {"r": float(self._return), "l": self._steps}}
             self.agents = []
         return (
             self._observe(self._state),

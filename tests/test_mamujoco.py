@@ -19,19 +19,23 @@ OTHERS = ["mamujoco:Hopper-3x1", "mamujoco:Swimmer-2x1", "mamujoco:Reacher-2x1",
           "mamujoco:Ant-2x4d", "mamujoco:HumanoidStandup-9|8", "mamujoco:ManySegmentAnt-2x3"]
 
 
-def reference(name: str) -> MultiAgentMujocoEnv:
+def reference(name: str, agent_obsk: int = 1) -> MultiAgentMujocoEnv:
     scenario, conf = parse_name(name)
     factorization = walker3x2_factorization() if name == "walker3x2" else None
-    return MultiAgentMujocoEnv(scenario, conf, agent_factorization=factorization)
+    return MultiAgentMujocoEnv(scenario, conf, agent_obsk=agent_obsk, agent_factorization=factorization)
 
 
 def random_actions(env, rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32) for a in env.possible_agents}
 
 
-@pytest.mark.parametrize("name", NAMED + OTHERS)
-def test_observations_equal_gymnasium_robotics(name: str) -> None:
-    ours, ref = mamujoco_env(name, agent_id=False, global_state_obs=False), reference(name)
+@pytest.mark.parametrize(
+    "name, agent_obsk",
+    [(name, 1) for name in NAMED + OTHERS] + [("ant4x2", 0), ("humanoid9|8", 2), ("walker3x2", 2), ("halfcheetah2x3", 3)],
+)
+def test_observations_equal_gymnasium_robotics(name: str, agent_obsk: int) -> None:
+    ours = mamujoco_env(name, agent_obsk=agent_obsk, agent_id=False, global_state_obs=False)
+    ref = reference(name, agent_obsk)
     assert ours.possible_agents == ref.possible_agents
     rng = np.random.default_rng(0)
     obs, _ = ours.reset(seed=1)
@@ -107,7 +111,7 @@ def test_time_limit_is_truncation_with_episode_stats() -> None:
     assert trunc == {"agent_0": True, "agent_1": True} and not any(term.values())
     assert env.agents == []
     assert infos["agent_0"]["episode"] == {"r": pytest.approx(total), "l": 5}
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ValueError, match="call reset"):
         env.step({a: np.zeros(3) for a in env.possible_agents})
 
 
@@ -174,6 +178,21 @@ def test_huge_finite_action_is_not_rejected() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the dot product and the env's ctrl cost overflow
         env.step({"agent_0": np.array([1e200, 0, 0]), "agent_1": np.zeros(3)})
+
+
+def test_render_rgb_array(monkeypatch) -> None:
+    import os
+
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # headless offscreen GL
+    env = mamujoco_env("halfcheetah2x3", render_mode="rgb_array")
+    env.reset(seed=0)
+    try:
+        frame = env.render()
+    except Exception as err:  # no usable GL on this machine
+        pytest.skip(f"no offscreen OpenGL: {err!r}")
+    finally:
+        env.close()
+    assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8
 
 
 def test_supersuit_sb3_ppo() -> None:
