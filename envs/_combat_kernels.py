@@ -69,6 +69,7 @@ ENERGY_REGEN_RATE = 0.7875
 MIN_HP_DAMAGE = 0.5  # SC2: armour never reduces a hit below 0.5
 SPLASH_HALF_LENGTH = 1.5  # colossus beam: a segment through the target, perpendicular to the shot
 SPLASH_WIDTH = 0.5
+ARRIVED = 0.1  # a moving unit this close to its goal becomes idle
 
 # Move actions 2-5: north, south, east, west.
 MOVE_DX = np.array([0.0, 0.0, 1.0, -1.0])
@@ -266,6 +267,8 @@ def _act(units: np.ndarray, u: int, dt: float) -> None:
     order = units[u, ORDER]
     if order == MOVE:
         _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
+        if _norm(units[u, GOAL_X] - units[u, X], units[u, GOAL_Y] - units[u, Y]) < ARRIVED:
+            units[u, ORDER] = STOP  # arrived: idle, so it auto-attacks from the next tick on
         return
     if units[u, HEALER] > 0.0:
         _act_healer(units, u, dt)
@@ -275,7 +278,7 @@ def _act(units: np.ndarray, u: int, dt: float) -> None:
         if units[t, ALIVE] > 0.0:
             _attack_or_approach(units, u, t, dt)
             return
-        order = STOP  # target died: the unit idles and auto-attacks like after a stop
+        units[u, ORDER] = STOP  # target died: idle and auto-attack, as after a stop
     elif order == ATTACK_MOVE:
         # Keep the acquired target while it is alive and in sight (as SC2 units do), else pick
         # the nearest one in sight; this also saves a search over all units every tick.
