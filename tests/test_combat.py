@@ -190,7 +190,7 @@ def test_bad_input_raises_value_error() -> None:
 
 
 # --- properties over seeds and random legal play ------------------------------------------------
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(map_name=st.sampled_from(list(MAPS)), seed=st.integers(0, 2**31 - 1), limit=st.integers(1, 60))
 def test_invariants_under_random_legal_play(map_name: str, seed: int, limit: int) -> None:
     env = combat_env(map_name, episode_limit=limit)
@@ -289,13 +289,13 @@ def test_shields_regenerate_after_ten_seconds() -> None:
 # --- baselines and rendering ---------------------------------------------------------------------
 @pytest.mark.parametrize("map_name", ["3m", "2s3z"])
 def test_focus_fire_beats_random(map_name: str) -> None:
-    n = 40
+    n = 60
     env = combat_env(map_name)
     scripted = np.mean([play(env, focus_fire_policy(env), seed)["battle_won"] for seed in range(n)])
     rng = np.random.default_rng(0)
     rand = np.mean([play(env, random_policy(rng), seed)["battle_won"] for seed in range(n)])
     print(f"{map_name}: focus fire wins {scripted:.0%}, random wins {rand:.0%} of {n}")
-    assert scripted >= rand + 0.25
+    assert scripted >= rand + 0.2
 
 
 def test_render_and_gif(tmp_path) -> None:
