@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -44,9 +44,7 @@ def _default_groups(n_agents: int, n_groups: int) -> torch.Tensor:
         return torch.zeros(n_agents, dtype=torch.long)
     if n_groups == n_agents:
         return torch.arange(n_agents)
-    raise ValueError(
-        f"group_of_agent is required when n_groups ({n_groups}) is neither 1 nor n_agents ({n_agents})"
-    )
+    raise ValueError(f"group_of_agent is required when n_groups ({n_groups}) is neither 1 nor n_agents ({n_agents})")
 
 
 class AgentLinear(nn.Module):
@@ -67,8 +65,12 @@ class AgentLinear(nn.Module):
         bias: bool = True,
     ) -> None:
         super().__init__()
-        for arg, value in (("in_features", in_features), ("out_features", out_features),
-                           ("n_agents", n_agents), ("n_groups", n_groups)):
+        for arg, value in (
+            ("in_features", in_features),
+            ("out_features", out_features),
+            ("n_agents", n_agents),
+            ("n_groups", n_groups),
+        ):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"AgentLinear: {arg} must be a positive int, got {value!r}")
         if group_of_agent is None:
@@ -76,9 +78,13 @@ class AgentLinear(nn.Module):
         else:
             groups = torch.as_tensor(group_of_agent, dtype=torch.long).flatten()
             if groups.numel() != n_agents:
-                raise ValueError(f"AgentLinear: group_of_agent has {groups.numel()} entries, expected n_agents={n_agents}")
+                raise ValueError(
+                    f"AgentLinear: group_of_agent has {groups.numel()} entries, expected n_agents={n_agents}"
+                )
             if groups.min() < 0 or groups.max() >= n_groups:
-                raise ValueError(f"AgentLinear: group_of_agent values must lie in [0, n_groups={n_groups}), got {groups.tolist()}")
+                raise ValueError(
+                    f"AgentLinear: group_of_agent values must lie in [0, n_groups={n_groups}), got {groups.tolist()}"
+                )
         self.in_features = in_features
         self.out_features = out_features
         self.n_agents = n_agents
@@ -131,8 +137,9 @@ class AgentLinear(nn.Module):
     def delta_weight(self) -> torch.Tensor:
         """The per-agent low-rank deltas `(alpha / r) B_i A_i`, shape `(n_agents, out, in)`."""
         if self.lora_A is None:
-            return torch.zeros(self.n_agents, self.out_features, self.in_features,
-                               device=self.weight.device, dtype=self.weight.dtype)
+            return torch.zeros(
+                self.n_agents, self.out_features, self.in_features, device=self.weight.device, dtype=self.weight.dtype
+            )
         return self.scaling * torch.bmm(self.lora_B, self.lora_A)
 
     def agent_weight(self) -> torch.Tensor:
@@ -170,8 +177,10 @@ class AgentLinear(nn.Module):
         return apply_agent_linear(x, *self.effective_params())
 
     def extra_repr(self) -> str:
-        text = (f"in_features={self.in_features}, out_features={self.out_features}, "
-                f"n_agents={self.n_agents}, n_groups={self.n_groups}, bias={self.bias is not None}")
+        text = (
+            f"in_features={self.in_features}, out_features={self.out_features}, "
+            f"n_agents={self.n_agents}, n_groups={self.n_groups}, bias={self.bias is not None}"
+        )
         if self.lora_A is not None:
             text += f", lora_rank={self.lora_rank}, lora_alpha={self.lora_alpha:g}"
         return text
@@ -229,16 +238,21 @@ class AgentGRU(nn.Module):
         the hidden state is reset to zero *before* step t. Returns `(outputs (T, B, N, hidden), h_T)`.
         """
         if x.dim() != 4 or x.shape[2] != self.n_agents or x.shape[3] != self.input_size:
-            raise ValueError(f"AgentGRU: x must have shape (T, B, n_agents={self.n_agents}, "
-                             f"input_size={self.input_size}), got {tuple(x.shape)}")
+            raise ValueError(
+                f"AgentGRU: x must have shape (T, B, n_agents={self.n_agents}, "
+                f"input_size={self.input_size}), got {tuple(x.shape)}"
+            )
         if h0.shape != (x.shape[1], self.n_agents, self.hidden_size):
-            raise ValueError(f"AgentGRU: h0 must have shape {(x.shape[1], self.n_agents, self.hidden_size)}, "
-                             f"got {tuple(h0.shape)}")
+            raise ValueError(
+                f"AgentGRU: h0 must have shape {(x.shape[1], self.n_agents, self.hidden_size)}, got {tuple(h0.shape)}"
+            )
         keep = None
         if episode_starts is not None:
             if episode_starts.shape not in (x.shape[:2], x.shape[:3]):
-                raise ValueError(f"AgentGRU: episode_starts must have shape {tuple(x.shape[:2])} or "
-                                 f"{tuple(x.shape[:3])}, got {tuple(episode_starts.shape)}")
+                raise ValueError(
+                    f"AgentGRU: episode_starts must have shape {tuple(x.shape[:2])} or "
+                    f"{tuple(x.shape[:3])}, got {tuple(episode_starts.shape)}"
+                )
             keep = 1.0 - episode_starts.to(x.dtype)
             keep = keep.reshape(*keep.shape[:2], -1, 1)  # broadcast over agents and hidden units
 
@@ -278,7 +292,9 @@ def _select(layers: dict[str, AgentLinear], names: Iterable[str] | None) -> dict
     return {n: m for n, m in layers.items() if n in chosen}
 
 
-def add_lora(module: nn.Module, rank: int, alpha: float | None = None, layers: Iterable[str] | None = None) -> nn.Module:
+def add_lora(
+    module: nn.Module, rank: int, alpha: float | None = None, layers: Iterable[str] | None = None
+) -> nn.Module:
     """Phase 2 of LoRASA: freeze every parameter of `module`, then add trainable per-agent adapters.
 
     `layers` picks layers by name (default: every agent-indexed layer). Returns `module`.
@@ -295,8 +311,9 @@ def add_lora(module: nn.Module, rank: int, alpha: float | None = None, layers: I
 
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
     """The adapter parameters (`lora_A`, `lora_B` of every adapted layer)."""
-    return [p for layer in agent_layers(module).values() if layer.lora_A is not None
-            for p in (layer.lora_A, layer.lora_B)]
+    return [
+        p for layer in agent_layers(module).values() if layer.lora_A is not None for p in (layer.lora_A, layer.lora_B)
+    ]
 
 
 def merge_lora(module: nn.Module) -> nn.Module:
@@ -329,9 +346,13 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 def lora_state_dict(module: nn.Module) -> dict[str, dict]:
     """Adapters only: `{layer name: {"lora_A", "lora_B", "alpha"}}`, a small file to ship beside the backbone."""
     return {
-        name: {"lora_A": layer.lora_A.detach().clone(), "lora_B": layer.lora_B.detach().clone(),
-               "alpha": layer.lora_alpha}
-        for name, layer in agent_layers(module).items() if layer.lora_A is not None
+        name: {
+            "lora_A": layer.lora_A.detach().clone(),
+            "lora_B": layer.lora_B.detach().clone(),
+            "alpha": layer.lora_alpha,
+        }
+        for name, layer in agent_layers(module).items()
+        if layer.lora_A is not None
     }
 
 
@@ -347,8 +368,10 @@ def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module
     if unknown:
         raise ValueError(f"load_lora_state_dict: saved adapters for layers the module does not have: {unknown}")
     if adapted and adapted != set(state):
-        raise ValueError(f"load_lora_state_dict: layer set mismatch: module has adapters on {sorted(adapted)}, "
-                         f"file has {sorted(state)}")
+        raise ValueError(
+            f"load_lora_state_dict: layer set mismatch: module has adapters on {sorted(adapted)}, "
+            f"file has {sorted(state)}"
+        )
     for name, entry in state.items():
         layer, A, B = layers[name], entry["lora_A"], entry["lora_B"]
         expected_A = (layer.n_agents, A.shape[1], layer.in_features)
@@ -359,8 +382,9 @@ def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module
                 f"do not fit (n_agents={layer.n_agents}, in={layer.in_features}, out={layer.out_features})"
             )
         if layer.lora_A is not None and layer.lora_rank != A.shape[1]:
-            raise ValueError(f"load_lora_state_dict: layer {name!r}: rank mismatch "
-                             f"(module {layer.lora_rank}, file {A.shape[1]})")
+            raise ValueError(
+                f"load_lora_state_dict: layer {name!r}: rank mismatch (module {layer.lora_rank}, file {A.shape[1]})"
+            )
     if not adapted:
         for p in module.parameters():
             p.requires_grad_(False)

@@ -1,0 +1,149 @@
+"""Rollout storage for recurrent multi-agent PPO, on top of SB3's `RolloutBuffer`.
+
+Agents are folded into SB3's env axis (`n_envs = num_envs * n_agents`), so SB3 stores
+observations, actions, rewards, values, log-probs and computes GAE for us. This subclass adds what
+MAPPO needs beside them (the global state, action masks, alive flags, the actor's hidden states and
+the critic's normalised predictions), the way sb3-contrib's `MaskableRolloutBuffer` adds masks.
+
+SB3's `RolloutBuffer.get()` shuffles single time steps, which a recurrent policy cannot train on,
+so `recurrent_chunks` replaces it: it cuts the rollout into chunks of `chunk_len` steps, each
+starting from the hidden state stored at rollout time, and keeps the agent axis intact.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.buffers import RolloutBuffer
+
+
+class RecurrentBatch(NamedTuple):
+    """One minibatch of chunks; shapes `(L, B, N, ...)` with L = chunk length, B = chunks."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    old_log_probs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    old_values_norm: torch.Tensor
+    states: torch.Tensor  # (L, B, S)
+    alive: torch.Tensor
+    action_masks: torch.Tensor | None
+    episode_starts: torch.Tensor  # (L, B)
+    hidden: torch.Tensor  # (B, N, H): the actor's state before the chunk's first step
+    index: torch.Tensor  # (B,): chunk ids, to look up per-chunk data the caller keeps (A2PO)
+
+
+class MultiAgentRolloutBuffer(RolloutBuffer):
+    """`(num_steps, num_envs * n_agents)` SB3 buffer plus multi-agent extras of shape `(T, E, N, ...)`."""
+
+    def __init__(
+        self,
+        num_steps: int,
+        num_envs: int,
+        n_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        agent_action_space: spaces.Space,
+        hidden_size: int,
+        gamma: float,
+        gae_lambda: float,
+    ) -> None:
+        self.num_envs, self.n_agents = num_envs, n_agents
+        self.state_dim, self.hidden_size = state_dim, hidden_size
+        self.n_actions = int(agent_action_space.n) if isinstance(agent_action_space, spaces.Discrete) else 0
+        obs_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        super().__init__(num_steps, obs_space, agent_action_space, "cpu", gae_lambda, gamma, num_envs * n_agents)
+
+    def reset(self) -> None:
+        super().reset()
+        T, E, N = self.buffer_size, self.num_envs, self.n_agents
+        self.states = np.zeros((T, E, self.state_dim), np.float32)
+        self.alive = np.zeros((T, E, N), np.float32)
+        self.action_masks = np.ones((T, E, N, self.n_actions), np.float32) if self.n_actions else None
+        self.hidden = np.zeros((T, E, N, self.hidden_size), np.float32)
+        self.values_norm = np.zeros((T, E, N), np.float32)
+
+    def add_step(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        episode_starts: np.ndarray,
+        values: torch.Tensor,
+        values_norm: torch.Tensor,
+        log_probs: torch.Tensor,
+        states: np.ndarray,
+        alive: np.ndarray,
+        action_masks: np.ndarray | None,
+        hidden: torch.Tensor,
+    ) -> None:
+        """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`."""
+        pos, E, N = self.pos, self.num_envs, self.n_agents
+        self.states[pos] = states
+        self.alive[pos] = alive
+        if self.action_masks is not None:
+            self.action_masks[pos] = action_masks
+        self.hidden[pos] = hidden.cpu().numpy()
+        self.values_norm[pos] = values_norm.cpu().numpy()
+        self.add(
+            obs.reshape(E * N, -1),
+            actions.reshape(E * N, -1),
+            rewards.reshape(E * N),
+            np.repeat(episode_starts, N),
+            values.reshape(-1),
+            log_probs.reshape(-1),
+        )
+
+    def per_agent(self, array: np.ndarray) -> np.ndarray:
+        """View an SB3 field `(T, E*N, ...)` as `(T, E, N, ...)`."""
+        return array.reshape(self.buffer_size, self.num_envs, self.n_agents, *array.shape[2:])
+
+    def recurrent_chunks(
+        self,
+        chunk_len: int,
+        num_minibatches: int,
+        generator: torch.Generator | None = None,
+        advantages: np.ndarray | None = None,
+        device: torch.device | str = "cpu",
+    ) -> Iterator[RecurrentBatch]:
+        """Yield `num_minibatches` minibatches of shuffled chunks covering the whole rollout.
+
+        `advantages` `(T, E, N)` overrides the buffer's own (A2PO recomputes them per agent).
+        """
+        T, E = self.buffer_size, self.num_envs
+        if T % chunk_len:
+            raise ValueError(f"num_steps ({T}) must be a multiple of the chunk length ({chunk_len})")
+        n_chunks = (T // chunk_len) * E
+
+        def chunked(array: np.ndarray) -> torch.Tensor:
+            # (T, E, ...) -> (L, T/L * E, ...): chunk c = (start block, env)
+            array = array.reshape(T // chunk_len, chunk_len, E, *array.shape[2:])
+            array = np.swapaxes(array, 0, 1).reshape(chunk_len, n_chunks, *array.shape[3:])
+            return torch.as_tensor(array, device=device)
+
+        adv = self.per_agent(self.advantages) if advantages is None else advantages
+        fields = dict(
+            obs=chunked(self.per_agent(self.observations)),
+            actions=chunked(self.per_agent(self.actions)),
+            old_log_probs=chunked(self.per_agent(self.log_probs)),
+            advantages=chunked(adv.astype(np.float32)),
+            returns=chunked(self.per_agent(self.returns)),
+            old_values_norm=chunked(self.values_norm),
+            states=chunked(self.states),
+            alive=chunked(self.alive),
+            action_masks=None if self.action_masks is None else chunked(self.action_masks),
+            episode_starts=chunked(self.per_agent(self.episode_starts)[:, :, 0]),
+        )
+        hidden = chunked(self.hidden)[0]  # the stored state at each chunk's first step
+        order = torch.randperm(n_chunks, generator=generator)
+        for idx in order.chunk(num_minibatches):
+            yield RecurrentBatch(
+                **{k: None if v is None else v[:, idx] for k, v in fields.items()},
+                hidden=hidden[idx],
+                index=idx,
+            )

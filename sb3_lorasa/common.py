@@ -1,0 +1,320 @@
+"""Plumbing shared by `algos/mappo_lora.py` and `algos/a2po_lora.py`.
+
+Nothing here is part of the algorithm: vectorised envs, action distributions over the agent axis,
+value normalisation, atomic checkpoints, deterministic evaluation and GIF capture.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import shutil
+import signal
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from sb3_contrib.common.maskable.distributions import MaskableCategoricalDistribution
+from stable_baselines3.common.distributions import DiagGaussianDistribution, Distribution
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+import envs
+from sb3_lorasa.lora import merge_lora
+from sb3_lorasa.networks import RecurrentActor
+
+
+class ConfigError(ValueError):
+    """A bad flag, env name or checkpoint: the scripts print it as one line and exit."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Environments
+# ----------------------------------------------------------------------------------------------
+def make_array_env(env_id: str, render_mode: str | None = None) -> envs.ArrayEnv:
+    """`envs.ArrayEnv` over `envs.make_env(env_id)`. The actor appends agent ids itself."""
+    kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
+    if envs.is_mamujoco(env_id):
+        kwargs["agent_id"] = False
+    return envs.ArrayEnv(envs.make_env(env_id, **kwargs))
+
+
+def make_vec_env(
+    env_id: str, num_envs: int, seed: int, kind: str = "dummy", env_fns: list[Callable[[], Any]] | None = None
+) -> VecEnv:
+    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset)."""
+    fns = env_fns or [lambda: make_array_env(env_id) for _ in range(num_envs)]
+    vec_env = SubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
+    vec_env.seed(seed)
+    return vec_env
+
+
+@dataclass
+class EnvSpec:
+    """What the networks need to know about an env."""
+
+    n_agents: int
+    obs_dim: int
+    state_dim: int
+    discrete: bool
+    action_dim: int  # discrete: number of actions; continuous: action dims per agent
+    action_low: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    action_high: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @classmethod
+    def of(cls, env: envs.ArrayEnv) -> EnvSpec:
+        obs_space = env.observation_space
+        n_agents, obs_dim = obs_space["obs"].shape
+        state_dim = obs_space["state"].shape[0]
+        if isinstance(env.action_space, spaces.MultiDiscrete):
+            return cls(n_agents, obs_dim, state_dim, True, int(env.action_space.nvec.max()))
+        return cls(
+            n_agents, obs_dim, state_dim, False, env.action_space.shape[1], env.action_space.low, env.action_space.high
+        )
+
+    def agent_action_space(self) -> spaces.Space:
+        if self.discrete:
+            return spaces.Discrete(self.action_dim)
+        return spaces.Box(-np.inf, np.inf, (self.action_dim,), np.float32)
+
+    def meta(self) -> dict:
+        return {
+            "n_agents": self.n_agents,
+            "obs_dim": self.obs_dim,
+            "state_dim": self.state_dim,
+            "discrete": self.discrete,
+            "action_dim": self.action_dim,
+        }
+
+
+def to_env_actions(actions: torch.Tensor, spec: EnvSpec) -> np.ndarray:
+    """Policy actions `(E, N, ...)` -> what `ArrayEnv.step` takes (continuous: clipped to the bounds)."""
+    actions = actions.cpu().numpy()
+    if spec.discrete:
+        return actions.astype(np.int64)
+    return np.clip(actions, spec.action_low, spec.action_high)
+
+
+# ----------------------------------------------------------------------------------------------
+# Action distributions over (..., N, A)
+# ----------------------------------------------------------------------------------------------
+def action_distribution(
+    out: torch.Tensor, log_std: torch.Tensor | None, action_masks: torch.Tensor | None
+) -> Distribution:
+    """SB3 distribution over the flattened leading axes (SB3's distributions expect `(batch, A)`).
+
+    Discrete: sb3-contrib's masked categorical (unavailable actions get no probability in
+    sampling, log-prob and entropy). Continuous: SB3's diagonal Gaussian. Reshape log-probs and
+    entropies back with `.reshape(out.shape[:-1])`.
+    """
+    flat = out.reshape(-1, out.shape[-1])
+    if log_std is None:
+        dist = MaskableCategoricalDistribution(out.shape[-1]).proba_distribution(flat)
+        if action_masks is not None:
+            dist.apply_masking(action_masks.reshape(flat.shape) > 0)
+        return dist
+    return DiagGaussianDistribution(out.shape[-1]).proba_distribution(flat, log_std.reshape(flat.shape))
+
+
+def flat_actions(actions: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """Actions `(..., N, A)` / `(..., N)` -> the `(batch, ...)` layout SB3's `log_prob` takes."""
+    return actions.reshape(-1) if discrete else actions.reshape(-1, actions.shape[-1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Value normalisation (MAPPO's ValueNorm, on SB3's RunningMeanStd)
+# ----------------------------------------------------------------------------------------------
+class ValueNormalizer:
+    """The critic predicts normalised values; returns are normalised for its loss."""
+
+    def __init__(self) -> None:
+        self.stats = RunningMeanStd(shape=())
+
+    def update(self, returns: np.ndarray) -> None:
+        self.stats.update(returns.reshape(-1))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - float(self.stats.mean)) / float(np.sqrt(self.stats.var + 1e-8))
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * float(np.sqrt(self.stats.var + 1e-8)) + float(self.stats.mean)
+
+    def state_dict(self) -> dict:
+        return {"mean": float(self.stats.mean), "var": float(self.stats.var), "count": float(self.stats.count)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stats.mean, self.stats.var, self.stats.count = (
+            np.float64(state["mean"]),
+            np.float64(state["var"]),
+            float(state["count"]),
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints: one folder per save, written under a temporary name and renamed (atomic)
+# ----------------------------------------------------------------------------------------------
+BACKBONE_FILE, ADAPTERS_FILE, ENVS_FILE, LATEST_FILE = "backbone.pt", "adapters.pt", "envs.pkl", "latest"
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(
+    run_dir: Path, step: int, backbone: dict, adapters: dict | None, env_state: Any | None, keep: int = 2
+) -> Path:
+    """Write `run_dir/checkpoints/step_<step>/` atomically and point `latest` at it.
+
+    `backbone.pt` holds everything but the adapters; `adapters.pt` holds only the adapters
+    (`lora_state_dict`), so a fine-tuned policy ships as a small file beside the backbone.
+    """
+    root = run_dir / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step_{step:012d}"
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp_"))
+    torch.save(backbone, tmp / BACKBONE_FILE)
+    if adapters:
+        torch.save(adapters, tmp / ADAPTERS_FILE)
+    if env_state is not None:
+        import cloudpickle  # env objects hold closures that plain pickle refuses
+
+        with open(tmp / ENVS_FILE, "wb") as f:
+            cloudpickle.dump(env_state, f)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    _atomic_write_text(root / LATEST_FILE, final.name)
+    older = sorted(p for p in root.glob("step_*") if p != final)
+    for old in older[: max(len(older) - (keep - 1), 0)]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def find_checkpoint(path: str | Path) -> Path:
+    """A checkpoint folder from a run dir, its `checkpoints/` dir, or the folder itself."""
+    path = Path(path)
+    for candidate in (path, path / "checkpoints"):
+        if (candidate / BACKBONE_FILE).exists():
+            return candidate
+        if (candidate / LATEST_FILE).exists():
+            found = candidate / (candidate / LATEST_FILE).read_text().strip()
+            if (found / BACKBONE_FILE).exists():
+                return found
+    raise ConfigError(f"no checkpoint found at {str(path)!r} (expected a run dir, or a folder with {BACKBONE_FILE})")
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict, dict | None, Any | None]:
+    """`(backbone, adapters or None, env_state or None)` of the checkpoint at `path`."""
+    folder = find_checkpoint(path)
+    try:
+        backbone = torch.load(folder / BACKBONE_FILE, map_location="cpu", weights_only=False)
+        adapters = (
+            torch.load(folder / ADAPTERS_FILE, map_location="cpu", weights_only=False)
+            if (folder / ADAPTERS_FILE).exists()
+            else None
+        )
+        env_state = None
+        if (folder / ENVS_FILE).exists():
+            with open(folder / ENVS_FILE, "rb") as f:
+                env_state = pickle.load(f)
+    except Exception as err:  # a truncated or foreign file: say which, not a deep trace
+        raise ConfigError(f"cannot read checkpoint {str(folder)!r}: {err}") from None
+    return backbone, adapters, env_state
+
+
+def check_compatible(meta: dict, expected: dict, what: str) -> None:
+    """Refuse a checkpoint made for another env or architecture, naming the first difference."""
+    for key, value in expected.items():
+        if key in meta and meta[key] != value:
+            raise ConfigError(f"{what} does not match: {key} is {meta[key]!r} in the checkpoint, {value!r} here")
+
+
+class GracefulInterrupt:
+    """Within `with`: the first Ctrl-C sets `requested` (the loop saves and stops at the end of the
+    iteration); a second Ctrl-C raises KeyboardInterrupt at once."""
+
+    def __enter__(self) -> GracefulInterrupt:
+        self.requested = False
+        self.previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("\nCtrl-C: saving a checkpoint after this iteration (Ctrl-C again to quit at once)", flush=True)
+
+    def __exit__(self, *exc: Any) -> None:
+        signal.signal(signal.SIGINT, self.previous)
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation with adapters merged into per-agent weights (paper Algorithm 3)
+# ----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(
+    actor: RecurrentActor,
+    env: envs.ArrayEnv,
+    spec: EnvSpec,
+    episodes: int,
+    seed: int,
+    device: torch.device | str = "cpu",
+    frames: list | None = None,
+) -> dict[str, float]:
+    """Deterministic episodes (argmax / mean action) with the merged actor.
+
+    Returns the mean episodic return and, for envs that report `battle_won`, the win rate. Appends
+    `env.render()` frames to `frames` when given.
+    """
+    policy = merge_lora(actor).eval()
+    returns, wins = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        hidden = policy.initial_state(1, device)
+        start = torch.ones(1, 1, device=device)
+        done, info = False, {}
+        while not done:
+            if frames is not None:
+                frames.append(env.render())
+            x = torch.as_tensor(obs["obs"], device=device)[None, None]
+            out, log_std, hidden = policy(x, hidden, start)
+            masks = torch.as_tensor(obs["action_mask"], device=device) if spec.discrete else None
+            action = action_distribution(out, log_std, masks).get_actions(deterministic=True)
+            action = action.reshape(spec.n_agents, -1) if not spec.discrete else action.reshape(spec.n_agents)
+            obs, _, terminated, truncated, info = env.step(to_env_actions(action, spec))
+            done = terminated or truncated
+            start = torch.zeros(1, 1, device=device)
+        returns.append(info["episode"]["r"])
+        if "battle_won" in info:
+            wins.append(float(info["battle_won"]))
+    result = {"episodic_return": float(np.mean(returns))}
+    if wins:
+        result["win_rate"] = float(np.mean(wins))
+    return result
+
+
+def write_gif(frames: list[np.ndarray], path: str | Path, fps: int = 15) -> Path:
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+    return path

@@ -1,0 +1,194 @@
+"""Smoke, equivalence and bad-input tests of algos/mappo_lora.py (run in-process, a few thousand steps)."""
+
+import csv
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _scripts import ROOT, load_script
+
+from sb3_lorasa.common import ConfigError, load_checkpoint
+
+mappo = load_script("mappo_lora")
+
+MUJOCO, COMBAT = "halfcheetah2x3", "3m"
+
+
+def quick_args(tmp_path: Path, env: str, name: str, **overrides) -> "mappo.Args":
+    """A tiny budget: 4 envs x 50 steps per iteration."""
+    base = dict(
+        env=env,
+        total_timesteps=800,
+        num_envs=4,
+        num_steps=50,
+        eval_interval=0,
+        eval_episodes=1,
+        progress_bar=False,
+        runs_dir=str(tmp_path),
+        run_name=name,
+        save_interval=1,
+    )
+    return mappo.Args(**{**base, **overrides})
+
+
+def read_csv(run_dir: Path, name: str = "progress.csv") -> list[dict]:
+    with open(run_dir / name) as f:
+        return list(csv.DictReader(f))
+
+
+def last(rows: list[dict], key: str) -> float:
+    return float([r[key] for r in rows if r.get(key, "") != ""][-1])
+
+
+@pytest.mark.parametrize("env", [MUJOCO, COMBAT])
+@pytest.mark.parametrize("sharing", ["ps", "nps", "mtl"])
+def test_smoke_each_sharing_mode(tmp_path, env, sharing):
+    run_dir = mappo.main(quick_args(tmp_path, env, f"{env}-{sharing}", sharing=sharing))
+    rows = read_csv(run_dir)
+    assert len(rows) == 4  # 800 steps / (4 envs x 50 steps)
+    for key in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "eval/episodic_return"):
+        assert np.isfinite(last(rows, key)), key
+    if env == COMBAT:
+        assert 0.0 <= last(rows, "eval/win_rate") <= 1.0
+    trainable = last(rows, "params/actor_trainable")
+    ps_actor = mappo.make_actor(*_spec_and_args(env, "ps"), "cpu")
+    ps_params = sum(p.numel() for p in ps_actor.parameters())
+    if sharing == "ps":
+        assert trainable == ps_params
+    else:
+        assert trainable > ps_params  # per-agent copies of (some) layers
+
+
+def _spec_and_args(env: str, sharing: str):
+    from sb3_lorasa.common import EnvSpec, make_array_env
+
+    return EnvSpec.of(make_array_env(env)), mappo.Args(env=env, sharing=sharing)
+
+
+@pytest.mark.parametrize("env", [MUJOCO, COMBAT])
+def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
+    run_dir = mappo.main(quick_args(tmp_path, env, "switch", rank=8, switch_step=400))
+    rows = read_csv(run_dir)
+    assert [int(float(r["phase"])) for r in rows] == [1, 1, 2, 2]
+    assert last(rows, "lora/switch_max_output_diff") < 1e-5
+    spec, args = _spec_and_args(env, "ps")
+    n_extra = spec.n_agents * sum(
+        8 * (layer.in_features + layer.out_features)
+        for layer in mappo.make_actor(spec, args, "cpu").modules()
+        if hasattr(layer, "lora_rank")
+    )
+    assert last(rows, "params/actor_trainable") == n_extra
+
+    # Phase 2 from a saved PS checkpoint: the backbone must come out bit-identical.
+    ps_dir = mappo.main(quick_args(tmp_path, env, "ps", total_timesteps=400))
+    lora_dir = mappo.main(quick_args(tmp_path, env, "lora", rank=8, pretrained=str(ps_dir)))
+    ps_backbone, _, _ = load_checkpoint(ps_dir)
+    backbone, adapters, _ = load_checkpoint(lora_dir)
+    assert backbone["phase"] == 2
+    for key, value in ps_backbone["actor"].items():
+        assert torch.equal(value, backbone["actor"][key]), key
+    assert any(not torch.equal(ps_backbone["critic"][k], v) for k, v in backbone["critic"].items())
+    assert set(adapters) == set(mappo.ACTOR_LAYERS)
+    assert all(entry["lora_B"].abs().max() > 0 for entry in adapters.values())
+    for entry in adapters.values():
+        assert set(entry) == {"lora_A", "lora_B", "alpha"}  # the adapter file holds only adapters
+
+
+def test_resume_equals_straight_run(tmp_path):
+    """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half)."""
+    common = dict(rank=4, switch_step=400)
+    straight = mappo.main(quick_args(tmp_path, COMBAT, "straight", total_timesteps=1600, **common))
+    first = mappo.main(quick_args(tmp_path, COMBAT, "halves", total_timesteps=800, **common))
+    resumed = mappo.main(replace(quick_args(tmp_path, COMBAT, "ignored", total_timesteps=1600), resume=str(first)))
+    assert resumed == first
+    a, a_adapters, _ = load_checkpoint(straight)
+    b, b_adapters, _ = load_checkpoint(resumed)
+    assert a["global_step"] == b["global_step"] == 1600
+    for part in ("actor", "critic"):
+        for key, value in a[part].items():
+            assert torch.equal(value, b[part][key]), (part, key)
+    for layer, entry in a_adapters.items():
+        assert torch.equal(entry["lora_A"], b_adapters[layer]["lora_A"])
+        assert torch.equal(entry["lora_B"], b_adapters[layer]["lora_B"])
+    assert a["value_norm"] == b["value_norm"]
+    straight_rows = read_csv(straight)
+    resumed_rows = read_csv(resumed, "progress_resumed_at_800.csv")
+    for key in ("losses/policy_loss", "losses/value_loss", "losses/approx_kl", "eval/episodic_return"):
+        assert last(straight_rows, key) == last(resumed_rows, key), key
+
+
+def test_eval_only_merges_adapters(tmp_path, capsys):
+    run_dir = mappo.main(quick_args(tmp_path, COMBAT, "for-eval", rank=4, switch_step=400))
+    capsys.readouterr()
+    mappo.main(mappo.Args(eval_only=True, checkpoint=str(run_dir), eval_episodes=2))
+    out = capsys.readouterr().out
+    assert "eval (3m, ps+lora4, step 800)" in out and "win_rate" in out
+    mappo.main(mappo.Args(eval_only=True, checkpoint=str(run_dir), capture_gif=True))
+    assert list(run_dir.glob("eval_800.gif"))
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(env="no_such_env"), "unknown env 'no_such_env'"),
+        (dict(rank=-1), "--rank must be >= 0"),
+        (dict(rank=8, switch_step=10_000), "--switch-step (10000) must lie in"),
+        (dict(num_steps=55), "multiple of --chunk-len"),
+        (dict(lora_layers=("fc1", "fc9")), "--lora-layers: unknown ['fc9']"),
+    ],
+)
+def test_bad_flags_raise_config_error(tmp_path, overrides, message):
+    with pytest.raises(ConfigError) as err:
+        mappo.main(quick_args(tmp_path, overrides.pop("env", COMBAT), "bad", **overrides))
+    assert message in str(err.value)
+
+
+def test_checkpoint_from_another_env_is_refused(tmp_path):
+    ps_dir = mappo.main(quick_args(tmp_path, COMBAT, "3m-ps", total_timesteps=200))
+    with pytest.raises(ConfigError, match="does not match: env is '3m'"):
+        mappo.main(quick_args(tmp_path, "8m", "8m-lora", rank=4, pretrained=str(ps_dir)))
+    with pytest.raises(ConfigError, match="no checkpoint found"):
+        mappo.main(mappo.Args(eval_only=True, checkpoint=str(tmp_path / "missing")))
+
+
+def test_cli_prints_one_line_errors(tmp_path):
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / "mappo_lora.py"), "--env", "nope", "--runs-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1
+    assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: unknown env 'nope'")
+
+
+def nan_reward_env():
+    """A combat env whose rewards turn NaN after 300 steps (for the NaN-loss test)."""
+    from envs.combat import combat_env
+
+    env = combat_env("3m")
+    step = env.step
+    calls = [0]
+
+    def poisoned(actions):
+        obs, rewards, terms, truncs, infos = step(actions)
+        calls[0] += 1
+        if calls[0] > 300 // 4:  # each of the 4 vec envs steps its own copy
+            rewards = {agent: float("nan") for agent in rewards}
+        return obs, rewards, terms, truncs, infos
+
+    env.step = poisoned
+    return env
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
+    args = quick_args(tmp_path, "test_mappo:nan_reward_env", "nan", total_timesteps=800)
+    with pytest.raises(mappo.NonFiniteLoss, match="non-finite loss"):
+        mappo.main(args)
+    backbone, _, _ = load_checkpoint(tmp_path / "nan")
+    assert backbone["global_step"] == 200
+    assert all(torch.isfinite(v).all() for v in backbone["actor"].values())
