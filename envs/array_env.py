@@ -68,7 +68,7 @@ class ArrayEnv(gymnasium.Env):
             self.action_space = spaces.MultiDiscrete([self.n_actions] * self.n_agents)
             # Without a mask from the env an agent may take any of its own actions.
             self._default_mask = (np.arange(self.n_actions) < self._n_actions[:, None]).astype(np.float32)
-            self._dead_mask = np.zeros(self.n_actions, dtype=np.float32)
+            self._dead_mask = np.zeros(self.n_actions, dtype=np.float32)  # a dead agent may only no-op
             self._dead_mask[0] = 1.0
         elif all(isinstance(s, spaces.Box) and len(s.shape) == 1 for s in act_spaces):
             self._act_dims = [s.shape[0] for s in act_spaces]
@@ -78,7 +78,6 @@ class ArrayEnv(gymnasium.Env):
             for i, s in enumerate(act_spaces):
                 low[i, : s.shape[0]], high[i, : s.shape[0]] = s.low, s.high
             self.action_space = spaces.Box(low, high, dtype=np.float32)
-            self._act_dtypes = [s.dtype for s in act_spaces]
         else:
             raise ValueError("ArrayEnv needs all agents' action spaces to be Discrete or all to be 1-D Box")
 
@@ -102,31 +101,35 @@ class ArrayEnv(gymnasium.Env):
             obs_spaces["action_mask"] = spaces.Box(0.0, 1.0, (self.n_agents, self.n_actions), np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
 
-        self._alive = np.zeros(self.n_agents, dtype=bool)
+        self._live: list[int] = []  # indices of the agents that act this step
+        self._alive = np.zeros(self.n_agents, dtype=np.float32)
         self._episode_return, self._episode_length = 0.0, 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         obs, infos = self.env.reset(seed=seed, options=options)
-        self._alive = np.array([agent in obs for agent in self.agents])
+        self._live = [i for i, agent in enumerate(self.agents) if agent in obs]
+        self._alive = np.zeros(self.n_agents, dtype=np.float32)
+        self._alive[self._live] = 1.0
         self._episode_return, self._episode_length = 0.0, 0
-        return self._observation(obs, infos), self._merge_infos(infos)
+        return self._observation(obs, infos, self._live), self._merge_infos(infos)
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
-        live = [agent for agent, alive in zip(self.agents, self._alive) if alive]
+        live = self._live
         obs, rewards, terminations, truncations, infos = self.env.step(self._agent_actions(action))
 
-        reward = float(np.mean([rewards[a] for a in rewards])) if rewards else 0.0
+        reward = float(sum(rewards.values()) / len(rewards)) if rewards else 0.0
         any_truncated = any(truncations.values())
-        terminated = all(terminations.get(agent, False) for agent in live) or (
-            not self.env.agents and not any_truncated
-        )
+        agents = self.agents
+        terminated = all(terminations.get(agents[i], False) for i in live) or (not self.env.agents and not any_truncated)
         truncated = any_truncated and not terminated
-        # An agent keeps acting while it has an observation and did not terminate (truncation
-        # ends the episode for everyone, but the final observation is still a live one).
-        self._alive = np.array(
-            [alive and agent in obs and not terminations.get(agent, False) for agent, alive in zip(self.agents, self._alive)]
-        )
+        # An agent keeps acting while it has an observation and did not terminate (truncation ends
+        # the episode for everyone, but the final observation is still a live one).
+        still = [i for i in live if agents[i] in obs and not terminations.get(agents[i], False)]
+        if len(still) != len(live):
+            self._live = still
+            self._alive = np.zeros(self.n_agents, dtype=np.float32)
+            self._alive[still] = 1.0
         self._episode_return += reward
         self._episode_length += 1
 
@@ -135,25 +138,23 @@ class ArrayEnv(gymnasium.Env):
             info["episode"] = {"r": self._episode_return, "l": self._episode_length}
         return self._observation(obs, infos, live), reward, terminated, truncated, info
 
-    def _observation(self, obs: dict, infos: dict, live: list[str] | None = None) -> dict[str, np.ndarray]:
-        """Arrays for this step; `live` (the agents alive before the step) may report a final obs."""
-        live = self.agents if live is None else live
+    def _observation(self, obs: dict, infos: dict, live: list[int]) -> dict[str, np.ndarray]:
+        """Arrays for this step; `live` are the agents that acted, whose (final) obs are reported."""
         obs_array = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
-        for i, agent in enumerate(self.agents):
-            if agent in obs and agent in live:
+        for i in live:
+            agent = self.agents[i]
+            if agent in obs:
                 obs_array[i, : self._obs_sizes[i]] = self._flatten[i](obs[agent])
         if self._has_state:
-            state = np.asarray(self.env.state(), dtype=np.float32).ravel()
+            state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
         else:
-            state = obs_array.ravel()
-        out = {"obs": obs_array, "state": state, "alive": self._alive.astype(np.float32)}
+            state = obs_array.reshape(-1)
+        out = {"obs": obs_array, "state": state, "alive": self._alive.copy()}
         if self.discrete:
-            mask = self._default_mask.copy()
-            for i, agent in enumerate(self.agents):
-                if not self._alive[i]:
-                    mask[i] = self._dead_mask
-                elif "action_mask" in infos.get(agent, {}):
-                    agent_mask = np.asarray(infos[agent]["action_mask"], dtype=np.float32)
+            mask = np.where(self._alive[:, None] > 0, self._default_mask, self._dead_mask)
+            for i in self._live:
+                agent_mask = infos.get(self.agents[i], {}).get("action_mask")
+                if agent_mask is not None:
                     mask[i] = 0.0
                     mask[i, : len(agent_mask)] = agent_mask
             out["action_mask"] = mask
@@ -167,10 +168,8 @@ class ArrayEnv(gymnasium.Env):
             if action.shape != (self.n_agents,):
                 raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents},): one int per agent")
             actions = {}
-            for i, agent in enumerate(self.agents):
-                if not self._alive[i]:
-                    continue
-                a = action[i]
+            for i in self._live:
+                agent, a = self.agents[i], action[i]
                 if not np.isfinite(a) or a != int(a):
                     raise ValueError(f"{agent}: action {a} is not an integer")
                 a = int(a)
@@ -180,14 +179,11 @@ class ArrayEnv(gymnasium.Env):
             return actions
         if action.shape != (self.n_agents, self.act_dim):
             raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents}, {self.act_dim})")
-        actions = {}
-        for i, agent in enumerate(self.agents):
-            if not self._alive[i]:
-                continue
-            a = action[i, : self._act_dims[i]].astype(self._act_dtypes[i])
-            if not np.isfinite(a).all():
-                raise ValueError(f"{agent}: action contains NaN or inf: {a}")
-            actions[agent] = a
+        actions = {self.agents[i]: action[i, : self._act_dims[i]] for i in self._live}
+        if not np.isfinite(action).all():  # NaN in padding or in dead agents' rows is fine
+            for agent, a in actions.items():
+                if not np.isfinite(a).all():
+                    raise ValueError(f"{agent}: action contains NaN or inf: {a}")
         return actions
 
     def _merge_infos(self, infos: dict) -> dict[str, Any]:
