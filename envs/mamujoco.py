@@ -230,7 +230,7 @@ class MaMuJoCoEnv(ParallelEnv):
         remap = np.full(n_src + 2, -1, dtype=np.int64)
         remap[kept] = np.arange(len(kept))
         self._idx = remap[idx]
-        self._sources = [getattr(data, f).reshape(-1) for f in self._fields] + [np.array([0.0, 1.0])]
+        self._refresh_sources()
         sizes = {s.stop - s.start for s in self._slices}
         self._rows = (n_agents, sizes.pop()) if len(sizes) == 1 and not self._slow_agents else None
 
@@ -253,7 +253,7 @@ class MaMuJoCoEnv(ParallelEnv):
         return self._state
 
     def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
-        parts = self._sources  # views of the MuJoCo data fields, then the constants
+        parts = self._sources
         src = np.concatenate([state, *parts] if self._use_state else parts)
         flat = src[self._idx]
         if self._clip is not None:
@@ -266,7 +266,13 @@ class MaMuJoCoEnv(ParallelEnv):
             flat[s.start : s.start + len(obs)] = obs
         return {agent: flat[s] for agent, s in zip(self.possible_agents, self._slices)}
 
+    def _refresh_sources(self) -> None:
+        """Cache views of the MuJoCo data fields the observations read (then the two constants)."""
+        data = self._env.data
+        self._sources = [getattr(data, f).reshape(-1) for f in self._fields] + [np.array([0.0, 1.0])]
+
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self._refresh_sources()  # a copied env (deepcopy) has new MjData buffers
         self._state, info = self._env.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
         self._steps, self._return = 0, 0.0
