@@ -563,6 +563,8 @@ def main(args: Args) -> Path:
             logger.record("params/trainable", count_parameters(actor, True) + count_parameters(critic, True))
             logger.record("params/total", count_parameters(actor) + count_parameters(critic))
             logger.record("phase", phase)
+            logger.record("time/total_timesteps", global_step)
+            logger.record("time/iterations", iteration)
             if next_eval is not None and global_step >= next_eval or global_step >= args.total_timesteps:
                 result = evaluate(actor, eval_env, spec, args.eval_episodes, args.seed + 10_000, device)
                 for key, value in result.items():
