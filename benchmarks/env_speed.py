@@ -1,13 +1,13 @@
 """Steps/s of each MaMuJoCo scenario: raw single-agent env vs gymnasium-robotics vs ours, in one run.
 
+    python benchmarks/env_speed.py [--chunk 200] [--rounds 30] [--scenarios walker3x2 ...]
+
+Every env steps the same pre-drawn random actions (drawing them is not timed) from the same seed,
+so all follow the same trajectory; episode resets are timed. The envs take turns, `--chunk` steps
+each, for `--rounds` rounds; a table cell is the median over rounds of steps/s, and a ratio is the
+median over rounds of (env steps/s / raw steps/s in the same round). Turns of a few milliseconds
+let load from other processes hit all envs alike, which makes the ratios stable on a shared machine.
 The last column is ours wrapped in `ArrayEnv` (the arrays the training scripts step), for scale.
-
-    python benchmarks/env_speed.py [--steps 1000] [--repeats 10]
-
-All three step the same pre-drawn random actions from the same seed (drawing them is not timed) and
-reset on episode end (timed). They run in turns, `--repeats` short runs each, and the best run of
-each is kept: on a shared machine, the best of many short runs is the least disturbed measurement.
-Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -23,73 +23,92 @@ from envs import ArrayEnv
 from envs.mamujoco import mamujoco_env, parse_name, walker3x2_factorization
 
 SCENARIOS = ("halfcheetah2x3", "walker3x2", "ant4x2", "humanoid9|8")
+N_POOL = 1000  # pre-drawn actions, cycled
 
 
-def _steps_per_s(step: Callable[[int], bool], reset: Callable[[], None], n_steps: int) -> float:
-    """Time `n_steps` calls of `step(t)` (which returns True when the episode ended)."""
-    reset()
-    start = time.perf_counter()
-    for t in range(n_steps):
-        if step(t):
-            reset()
-    return n_steps / (time.perf_counter() - start)
+class Runner:
+    """Steps one env through the action pool, resetting (timed) at episode ends."""
+
+    def __init__(self, step: Callable[[int], bool], reset: Callable[[], None]):
+        self.step, self.reset, self.t = step, reset, 0
+        reset()
+
+    def steps_per_s(self, n_steps: int) -> float:
+        step, t0 = self.step, self.t
+        start = time.perf_counter()
+        for t in range(t0, t0 + n_steps):
+            if step(t % N_POOL):
+                self.reset()
+        self.t = t0 + n_steps
+        return n_steps / (time.perf_counter() - start)
 
 
-def bench(name: str, n_steps: int, repeats: int) -> dict[str, float]:
+def runners(name: str) -> dict[str, Runner]:
     scenario, conf = parse_name(name)
     factorization = walker3x2_factorization() if name == "walker3x2" else None
     gr = MultiAgentMujocoEnv(scenario, conf, agent_factorization=factorization)
-    ours = mamujoco_env(name)
     raw = gr.single_agent_env.unwrapped
-    rng = np.random.default_rng(0)
-    n_pool = 1000
-    global_actions = rng.uniform(-1, 1, (n_pool, raw.action_space.shape[0])).astype(np.float32)
-    dict_actions = [gr.map_global_action_to_local_actions(a) for a in global_actions]
+    ours = mamujoco_env(name)
     array_env = ArrayEnv(mamujoco_env(name))
-    array_actions = np.zeros((n_pool, array_env.n_agents, array_env.act_dim), dtype=np.float32)
+    rng = np.random.default_rng(0)
+    global_actions = rng.uniform(-1, 1, (N_POOL, raw.action_space.shape[0])).astype(np.float32)
+    dict_actions = [gr.map_global_action_to_local_actions(a) for a in global_actions]
+    array_actions = np.zeros((N_POOL, array_env.n_agents, array_env.act_dim), dtype=np.float32)
     for t, actions in enumerate(dict_actions):
         for i, agent in enumerate(array_env.agents):
             array_actions[t, i, : len(actions[agent])] = actions[agent]
+    raw_steps = [0]
 
-    def raw_step(t: int) -> bool:
-        _, _, terminated, _, _ = raw.step(global_actions[t % n_pool])
-        return terminated or t % 1000 == 999  # raw has no time limit; cut episodes as TimeLimit would
+    def raw_step(t: int) -> bool:  # the unwrapped env has no time limit: cut at 1000 like TimeLimit
+        _, _, terminated, _, _ = raw.step(global_actions[t])
+        raw_steps[0] += 1
+        return terminated or raw_steps[0] >= 1000
+
+    def raw_reset() -> None:
+        raw.reset(seed=0)
+        raw_steps[0] = 0
 
     def pz_step(env) -> Callable[[int], bool]:
         def step(t: int) -> bool:
-            env.step(dict_actions[t % n_pool])
+            env.step(dict_actions[t])
             return not env.agents
 
         return step
 
     def array_step(t: int) -> bool:
-        _, _, terminated, truncated, _ = array_env.step(array_actions[t % n_pool])
+        _, _, terminated, truncated, _ = array_env.step(array_actions[t])
         return terminated or truncated
 
-    runs = {
-        "raw": (raw_step, lambda: raw.reset(seed=0)),
-        "gr": (pz_step(gr), lambda: gr.reset(seed=0)),
-        "ours": (pz_step(ours), lambda: ours.reset(seed=0)),
-        "array": (array_step, lambda: array_env.reset(seed=0)),
+    return {
+        "raw": Runner(raw_step, raw_reset),
+        "gr": Runner(pz_step(gr), lambda: gr.reset(seed=0)),
+        "ours": Runner(pz_step(ours), lambda: ours.reset(seed=0)),
+        "array": Runner(array_step, lambda: array_env.reset(seed=0)),
     }
-    best = dict.fromkeys(runs, 0.0)
-    for _ in range(repeats):  # interleave so drifting machine load hits all three alike
-        for key, (step, reset) in runs.items():
-            best[key] = max(best[key], _steps_per_s(step, reset, n_steps))
-    return best
+
+
+def bench(name: str, chunk: int, rounds: int) -> tuple[dict[str, float], dict[str, float]]:
+    """(median steps/s, median per-round ratio to raw) per env kind."""
+    envs = runners(name)
+    sps = {key: [] for key in envs}
+    for _ in range(rounds):
+        for key, runner in envs.items():
+            sps[key].append(runner.steps_per_s(chunk))
+    raw = np.array(sps["raw"])
+    return {k: float(np.median(v)) for k, v in sps.items()}, {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--chunk", type=int, default=200, help="steps per turn")
+    parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     args = parser.parse_args()
     print("| scenario | raw env steps/s | gymnasium-robotics (x raw) | ours (x raw) | ours in ArrayEnv (x raw) |")
     print("|---|---:|---:|---:|---:|")
     for name in args.scenarios:
-        sps = bench(name, args.steps, args.repeats)
-        cells = [f"{sps[k]:,.0f} ({sps[k] / sps['raw']:.2f}x)" for k in ("gr", "ours", "array")]
+        sps, ratio = bench(name, args.chunk, args.rounds)
+        cells = [f"{sps[k]:,.0f} ({ratio[k]:.2f}x)" for k in ("gr", "ours", "array")]
         print(f"| {name} | {sps['raw']:,.0f} | " + " | ".join(cells) + " |", flush=True)
 
 
