@@ -41,6 +41,8 @@ class ArrayEnv(gymnasium.Env):
     terminated: every live agent terminated (or none is left); truncated: any truncation otherwise.
     Info: the agents' infos merged into one dict, plus `episode = {"r", "l"}` at the episode end and
         `battle_won` if any agent reported it.
+    Illegal input (wrong shape, NaN/inf, a masked action) raises ValueError naming the agent. The env
+    checkers step unmasked random actions, so they pass only where every action is legal.
     """
 
     def __init__(self, parallel_env: ParallelEnv):
