@@ -1,0 +1,823 @@
+"""Recurrent A2PO with LoRASA: parameter-sharing pretraining, then per-agent low-rank adapters.
+
+    python algos/a2po_lora.py --env walker3x2 --rank 8           # PS, then PS+LoRA after --switch-step
+    python algos/a2po_lora.py --env 3m --rank 0                   # plain PS (+ agent id)
+    python algos/a2po_lora.py --env 2s3z --sharing nps            # one network per agent
+    python algos/a2po_lora.py --env 3m --agent-order random --loop-order agent  # ablations
+    python algos/a2po_lora.py --eval-only --checkpoint runs/<run>  # merged adapters, deterministic
+
+A2PO (Wang et al., ICLR 2023) is MAPPO with an agent-by-agent update; everything else is the MAPPO
+script's. `diff algos/mappo_lora.py algos/a2po_lora.py` shows exactly what A2PO changes.
+
+Implementation details (the numbers mark the code below):
+ [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, input LayerNorm, orthogonal
+     init with gain 0.01 on the head; every layer is an `AgentLinear`, so PS / NPS / MTL are group
+     tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id.
+ [2] Centralised critic on [global state, one-hot agent id], shared by all agents, with value
+     normalisation (the critic predicts normalised values; GAE uses denormalised ones).
+ [3] Continuous actions: a diagonal Gaussian whose mean and log-std both come from the head (so
+     adapters adapt both, as in the paper), *not* tanh-squashed: the squashed Gaussian's log-prob
+     needs the atanh of stored actions, which is unstable at the bounds, and MAPPO's public code
+     uses an unsquashed Gaussian. Sampled actions are clipped to the bounds only when sent to the
+     env. Discrete actions: masked categorical (masked in sampling, log-prob and entropy).
+ [4] Rollouts store the GRU state each agent had before each step; the state resets at episode starts.
+ [5] Proper time limits: on truncation the reward is bootstrapped with gamma * V(final state),
+     then SB3's RolloutBuffer computes GAE (agents are folded into its env axis).
+ [6] Advantages are normalised over alive agents only; dead agents are excluded from every loss.
+ [7] Recurrent training on chunks of `chunk_len` steps starting from the stored hidden states.
+ [8] Clipped surrogate + entropy bonus; value loss max(huber(R - v), huber(R - v_clipped)) on
+     normalised returns; separate Adam optimisers and separate grad-norm clipping for actor/critic.
+ [9] LoRASA switch: at `switch_step` the actor backbone is frozen and per-agent adapters are added
+     (B = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
+     trains only the adapters, while the critic and the value normaliser carry on. Each agent's
+     adapters get gradients only from that agent's samples, because the agent axis is kept.
+[10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
+[11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
+     normaliser, RNG states, counters and (with the default dummy vec env) the envs themselves,
+     so a resumed run continues exactly.
+[12] A2PO: agents are updated one after another (`agent_order`); each turn's losses cover only
+     that agent's samples. With PS the turn still updates the shared weights; in phase 2 it
+     updates only that agent's adapters, since they get no gradient from other agents' samples.
+[13] At the start of agent i's turn the current policy recomputes all agents' log-probs in one
+     batched forward; the already-updated agents' ratio product w gives agent i's advantage by a
+     truncated importance-weighted GAE (traces lambda * min(1, w)) and its correction
+     clip(w, 1 - others_clip, 1 + others_clip), detached.
+[14] The k-th agent of the order clips its corrected ratio at eps * (0.5 * k / N + 0.5).
+[15] Loop orders: `agent` (each agent runs all epochs, then the next) or `ppo` (every epoch loops
+     over the agents). One agent reduces every A2PO piece to MAPPO's (tests/test_a2po.py).
+"""
+
+from __future__ import annotations
+
+import random
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file from a source checkout
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
+from stable_baselines3.common.utils import explained_variance
+from tqdm import tqdm
+
+from sb3_lorasa.buffer import MultiAgentRolloutBuffer
+from sb3_lorasa.common import (
+    ConfigError,
+    EnvSpec,
+    GracefulInterrupt,
+    ValueNormalizer,
+    action_distribution,
+    check_compatible,
+    evaluate,
+    flat_actions,
+    load_checkpoint,
+    make_array_env,
+    make_vec_env,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    to_env_actions,
+    write_gif,
+)
+from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+
+ALGO = "a2po"
+
+
+@dataclass
+class Args:
+    env: str = "walker3x2"
+    """env name: a MaMuJoCo scenario (halfcheetah2x3, ant4x2, walker3x2, humanoid9|8), a combat map
+    (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2), mamujoco:<Scenario>-<conf>, or package.module:factory"""
+    seed: int = 1
+    """seed of the run (torch, numpy, python and the envs)"""
+    total_timesteps: int | None = None
+    """env steps of the whole run, both phases (default: 1e6 MaMuJoCo, 5e5 combat)"""
+    num_envs: int = 8
+    """parallel environments"""
+    num_steps: int | None = None
+    """steps per env per rollout, a multiple of --chunk-len (default: 250 MaMuJoCo, 100 combat)"""
+    learning_rate: float | None = None
+    """Adam learning rate of actor and critic (default: 3e-4 MaMuJoCo, 5e-4 combat)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float | None = None
+    """GAE lambda (default: 0.93 MaMuJoCo, 0.9 Humanoid, 0.95 combat, 0.9 3s5z_vs_3s6z)"""
+    num_minibatches: int = 1
+    """minibatches per epoch (the paper uses 1)"""
+    update_epochs: int | None = None
+    """epochs per update (default: 5, Ant 8)"""
+    clip_coef: float = 0.2
+    """surrogate clipping coefficient (of the last agent in the order; earlier agents clip tighter [14])"""
+    others_clip: float | None = None
+    """clip range of the already-updated agents' ratio product (default: --clip-coef / 2)"""
+    agent_order: Literal["semi-greedy", "random", "cyclic"] = "semi-greedy"
+    """update order: semi-greedy (largest mean |A_i / V_i| first, then a random one, alternating),
+    random, or cyclic (the identity order rotated by one agent each iteration)"""
+    loop_order: Literal["agent", "ppo"] | None = None
+    """agent: each agent runs all its epochs before the next; ppo: every epoch loops over the agents
+    (default: agent MaMuJoCo, ppo combat)"""
+    ent_coef: float | None = None
+    """entropy bonus (default: 0 MaMuJoCo, 0.01 combat)"""
+    value_clip: float = 0.2
+    """value clipping range (normalised values)"""
+    huber_delta: float = 10.0
+    """Huber loss delta of the value loss"""
+    max_grad_norm: float = 10.0
+    """gradient-norm clip, applied to actor and critic separately"""
+    chunk_len: int = 10
+    """length of the recurrent training chunks"""
+    hidden_size: int = 64
+    """width of actor and critic"""
+    sharing: Literal["ps", "nps", "mtl"] = "ps"
+    """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head"""
+    rank: int = 0
+    """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
+    lora_alpha: float | None = None
+    """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
+    lora_learning_rate: float = 3e-4
+    """Adam learning rate of the adapters in phase 2 (the paper's PS+LoRA runs use 3e-4)"""
+    switch_step: int | None = None
+    """env step at which PS pretraining stops and adapter fine-tuning starts (default: the paper's
+    switch point as a fraction of its budget, times --total-timesteps, but at least 30%)"""
+    lora_layers: tuple[str, ...] = ACTOR_LAYERS
+    """actor layers that get adapters (for the placement ablation)"""
+    pretrained: str | None = None
+    """start phase 2 at once from this PS run or checkpoint (the paper's two-step recipe)"""
+    eval_interval: int = 50_000
+    """evaluate every this many env steps (0: only at the end)"""
+    eval_episodes: int = 10
+    """deterministic evaluation episodes"""
+    save_interval: int = 10
+    """save a checkpoint every this many iterations (and at the end and on Ctrl-C)"""
+    resume: str | None = None
+    """continue this run dir with its saved flags (only --total-timesteps may change, to extend it)"""
+    eval_only: bool = False
+    """only evaluate --checkpoint (adapters merged) and exit"""
+    checkpoint: str | None = None
+    """run dir or checkpoint folder for --eval-only"""
+    capture_gif: bool = False
+    """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
+    vec_env: Literal["dummy", "subproc"] = "dummy"
+    """SB3 vec env; resume restores the envs exactly only with dummy"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """torch device"""
+    torch_deterministic: bool = True
+    """torch.backends.cudnn.deterministic"""
+    threads: int = 1
+    """torch CPU threads (small networks run fastest on one)"""
+    progress_bar: bool = True
+    """show a progress bar (otherwise SB3's logger prints a table per iteration)"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "sb3-lorasa"
+    """W&B project"""
+    runs_dir: str = "runs"
+    """where run folders go"""
+    run_name: str | None = None
+    """run folder name (default: <env>__<algo>__<method>__<seed>__<time>)"""
+
+
+MAMUJOCO_DEFAULTS = dict(
+    total_timesteps=1_000_000,
+    num_steps=250,
+    learning_rate=3e-4,
+    gae_lambda=0.93,
+    update_epochs=5,
+    ent_coef=0.0,
+    loop_order="agent",
+)
+COMBAT_DEFAULTS = dict(
+    total_timesteps=500_000,
+    num_steps=100,
+    learning_rate=5e-4,
+    gae_lambda=0.95,
+    update_epochs=5,
+    ent_coef=0.01,
+    loop_order="ppo",
+)
+ENV_DEFAULTS = {
+    "ant4x2": dict(update_epochs=8),
+    "humanoid9|8": dict(gae_lambda=0.9),
+    "humanoid9x8": dict(gae_lambda=0.9),
+    "3s5z_vs_3s6z": dict(gae_lambda=0.9),
+}
+# The paper's A2PO switch points (env steps) out of its 12e6-step budget.
+PAPER_SWITCH = {
+    "halfcheetah2x3": 3e6,
+    "walker3x2": 2e6,
+    "ant4x2": 4e6,
+    "humanoid9|8": 3e6,
+    "humanoid9x8": 3e6,
+    "3s5z": 2e5,
+    "1c3s5z": 5e5,
+    "3s5z_vs_3s6z": 2e6,
+    "MMM2": 2e6,
+}
+PAPER_BUDGET, MIN_SWITCH_FRACTION = 12e6, 0.3
+
+
+def resolve_args(args: Args, discrete: bool) -> Args:
+    """Fill the per-env defaults (None fields) and check every flag, one clear error each."""
+    defaults = {**(COMBAT_DEFAULTS if discrete else MAMUJOCO_DEFAULTS), **ENV_DEFAULTS.get(args.env, {})}
+    args = replace(args, **{k: v for k, v in defaults.items() if getattr(args, k) is None})
+    if args.switch_step is None:
+        fraction = max(PAPER_SWITCH.get(args.env, 0.0) / PAPER_BUDGET, MIN_SWITCH_FRACTION)
+        args = replace(args, switch_step=int(fraction * args.total_timesteps))
+    if args.lora_alpha is None:
+        args = replace(args, lora_alpha=float(max(args.rank, 1)))
+    if args.others_clip is None:
+        args = replace(args, others_clip=args.clip_coef / 2)
+    checks = [
+        (args.rank >= 0, f"--rank must be >= 0, got {args.rank}"),
+        (args.lora_alpha > 0, f"--lora-alpha must be > 0, got {args.lora_alpha}"),
+        (args.total_timesteps > 0, f"--total-timesteps must be > 0, got {args.total_timesteps}"),
+        (args.num_envs > 0, f"--num-envs must be > 0, got {args.num_envs}"),
+        (
+            args.chunk_len > 0 and args.num_steps % args.chunk_len == 0,
+            f"--num-steps ({args.num_steps}) must be a positive multiple of --chunk-len ({args.chunk_len})",
+        ),
+        (
+            0 < args.num_minibatches <= args.num_steps // args.chunk_len * args.num_envs,
+            f"--num-minibatches must be in [1, number of chunks], got {args.num_minibatches}",
+        ),
+        (args.update_epochs > 0, f"--update-epochs must be > 0, got {args.update_epochs}"),
+        (
+            args.learning_rate > 0 and args.lora_learning_rate > 0,
+            "--learning-rate and --lora-learning-rate must be > 0",
+        ),
+        (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1, "--gamma and --gae-lambda must lie in [0, 1]"),
+        (0 < args.clip_coef < 1 and 0 < args.others_clip < 1, "--clip-coef and --others-clip must lie in (0, 1)"),
+        (args.agent_order in ("semi-greedy", "random", "cyclic"), f"--agent-order: unknown {args.agent_order!r}"),
+        (args.loop_order in ("agent", "ppo"), f"--loop-order must be agent or ppo, got {args.loop_order!r}"),
+        (
+            args.rank == 0 or 0 <= args.switch_step < args.total_timesteps,
+            f"--switch-step ({args.switch_step}) must lie in [0, --total-timesteps ({args.total_timesteps}))",
+        ),
+        (args.pretrained is None or args.rank > 0, "--pretrained needs --rank > 0 (it starts the LoRA phase)"),
+        (
+            not set(args.lora_layers) - set(ACTOR_LAYERS),
+            f"--lora-layers: unknown {sorted(set(args.lora_layers) - set(ACTOR_LAYERS))}; "
+            f"choose from {', '.join(ACTOR_LAYERS)}",
+        ),
+        (args.device == "cpu" or torch.cuda.is_available(), "--device cuda: no CUDA device is available"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    return args
+
+
+def method_name(args: Args) -> str:
+    return args.sharing + (f"+lora{args.rank}" if args.rank else "")
+
+
+def make_actor(spec: EnvSpec, args: Args, device: torch.device) -> RecurrentActor:
+    return RecurrentActor(
+        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing
+    ).to(device)
+
+
+def architecture(spec: EnvSpec, args: Args) -> dict:
+    """What a checkpoint must share with this run to be loaded into it."""
+    return {"env": args.env, **spec.meta(), "hidden_size": args.hidden_size, "sharing": args.sharing}
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+# ---- A2PO pieces [12]-[15], top-level so that tests can check each on hand-made arrays ----------------
+def agent_clip(clip: float, position: int, n_agents: int) -> float:
+    """[14] Clip range of the agent updated `position`-th (from 1) of `n_agents`; the last one gets `clip`."""
+    return clip * (0.5 * position / n_agents + 0.5)
+
+
+def preceding_ratio(log_ratios: np.ndarray, preceding: np.ndarray) -> np.ndarray:
+    """prod_j rho_j over the agents flagged in `preceding` `(N,)`: log_ratios `(..., N)` -> `(...)`."""
+    return np.exp((log_ratios * preceding).sum(-1))
+
+
+def preceding_correction(ratio_product: np.ndarray, others_clip: float) -> np.ndarray:
+    """[13] P = clip(prod_j rho_j, 1 - others_clip, 1 + others_clip), a constant in agent i's loss."""
+    return np.clip(ratio_product, 1 - others_clip, 1 + others_clip)
+
+
+def a2po_surrogate(
+    ratio: torch.Tensor, correction: torch.Tensor, advantages: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """min(r' A, clip(r', 1 - clip, 1 + clip) A) with r' = rho_i * P: PPO's surrogate when P = 1."""
+    corrected = ratio * correction
+    return torch.min(corrected * advantages, corrected.clamp(1 - clip, 1 + clip) * advantages)
+
+
+def agent_scores(advantages: np.ndarray, values: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """mean |A_i / V_i| over each agent's alive steps: `(T, E, N)` arrays -> `(N,)`."""
+    ratio = np.abs(advantages) / np.maximum(np.abs(values), 1e-8)
+    return (ratio * alive).sum((0, 1)) / np.maximum(alive.sum((0, 1)), 1.0)
+
+
+def semi_greedy_order(scores: np.ndarray, rng: np.random.Generator) -> list[int]:
+    """The largest score left, then a random agent left, alternating."""
+    remaining = [int(i) for i in np.argsort(-scores, kind="stable")]
+    order = []
+    while remaining:
+        order.append(remaining.pop(0))
+        if remaining:
+            order.append(remaining.pop(int(rng.integers(len(remaining)))))
+    return order
+
+
+def agent_order(kind: str, scores: np.ndarray, iteration: int, rng: np.random.Generator) -> list[int]:
+    n_agents = len(scores)
+    if kind == "semi-greedy":
+        return semi_greedy_order(scores, rng)
+    if kind == "random":
+        return [int(i) for i in rng.permutation(n_agents)]
+    return [(iteration + k) % n_agents for k in range(n_agents)]
+
+
+def update_schedule(order: list[int], update_epochs: int, loop_order: str) -> list[tuple[int, int, bool]]:
+    """[15] `(position in the order from 1, agent, starts a turn)` for each epoch, in the order they run."""
+    if loop_order == "agent":
+        return [(k + 1, agent, epoch == 0) for k, agent in enumerate(order) for epoch in range(update_epochs)]
+    return [(k + 1, agent, True) for _ in range(update_epochs) for k, agent in enumerate(order)]
+
+
+def truncated_is_gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    episode_starts: np.ndarray,
+    last_values: np.ndarray,
+    last_dones: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+    ratio_product: np.ndarray | None = None,
+) -> np.ndarray:
+    """[13] A_t = sum_l gamma^(l-t) (prod_{k=t+1..l} c_k) delta_l with traces c_k = lambda * min(1, w_k).
+
+    Computed as A_t = delta_t + gamma * c_{t+1} * (1 - done) * A_{t+1}. Lambda enters only through the
+    traces, so with all w = 1 (or None) this is SB3's GAE; boundaries are handled as SB3 does (time
+    limits are already in the rewards [5]). Arrays `(T, ...)`, `last_*` `(...)`.
+    """
+    traces = gae_lambda * (np.ones_like(rewards) if ratio_product is None else np.minimum(1.0, ratio_product))
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(last_values)
+    for t in reversed(range(rewards.shape[0])):
+        if t == rewards.shape[0] - 1:
+            next_non_terminal, next_values, trace = 1.0 - last_dones, last_values, 0.0
+        else:
+            next_non_terminal, next_values, trace = 1.0 - episode_starts[t + 1], values[t + 1], traces[t + 1]
+        delta = rewards[t] + gamma * next_values * next_non_terminal - values[t]
+        last = delta + gamma * trace * next_non_terminal * last
+        advantages[t] = last
+    return advantages
+
+
+def to_chunks(array: np.ndarray, chunk_len: int) -> np.ndarray:
+    """`(T, E, ...)` -> `(L, T/L * E, ...)`, chunk c = (block c // E, env c % E): the layout of
+    `MultiAgentRolloutBuffer.recurrent_chunks`, whose `index` then picks a minibatch's chunks."""
+    T, E = array.shape[:2]
+    array = array.reshape(T // chunk_len, chunk_len, E, *array.shape[2:])
+    return np.swapaxes(array, 0, 1).reshape(chunk_len, T // chunk_len * E, *array.shape[3:])
+
+
+def from_chunks(array: np.ndarray, num_envs: int) -> np.ndarray:
+    """The inverse of `to_chunks`."""
+    L, n_chunks = array.shape[:2]
+    array = array.reshape(L, n_chunks // num_envs, num_envs, *array.shape[2:])
+    return np.swapaxes(array, 0, 1).reshape(n_chunks // num_envs * L, num_envs, *array.shape[3:])
+
+
+@torch.no_grad()
+def rollout_log_probs(
+    actor: RecurrentActor, buffer: MultiAgentRolloutBuffer, chunk_len: int, discrete: bool, device: torch.device
+) -> np.ndarray:
+    """[13] Log-probs `(T, E, N)` of the stored actions under the current actor: every chunk in one
+    batched forward, from the stored hidden states, as in training."""
+    # A private generator: the chunks' order does not matter here, and the global RNG stream stays MAPPO's.
+    mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device))
+    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts)
+    log_probs = torch.empty_like(mb.old_log_probs)
+    dist = action_distribution(out, log_std, mb.action_masks)
+    log_probs[:, mb.index] = dist.log_prob(flat_actions(mb.actions, discrete)).reshape(mb.alive.shape)
+    return from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
+
+
+def main(args: Args) -> Path:
+    if args.eval_only:
+        return eval_only(args)
+    resumed = None
+    if args.resume:
+        resumed = load_checkpoint(args.resume)
+        saved = Args(**resumed[0]["args"])
+        args = replace(
+            saved,
+            resume=args.resume,
+            progress_bar=args.progress_bar,
+            total_timesteps=args.total_timesteps or saved.total_timesteps,
+        )
+
+    # ---- Environments ------------------------------------------------------------------------
+    try:
+        probe_env = make_array_env(args.env)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    spec = EnvSpec.of(probe_env)
+    args = resolve_args(args, spec.discrete)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    order_rng = np.random.default_rng(args.seed)  # [12] the agent order's own stream, saved in checkpoints
+    torch.set_num_threads(args.threads)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device(args.device)
+    E, N, T = args.num_envs, spec.n_agents, args.num_steps
+
+    # ---- Actor [1], critic and value normaliser [2] ---------------------------------------------
+    actor = make_actor(spec, args, device)
+    critic = Critic(spec.state_dim, N, args.hidden_size).to(device)
+    value_norm = ValueNormalizer()
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    phase, global_step, iteration = 1, 0, 0
+
+    def start_lora_phase(probe_obs: torch.Tensor, probe_hidden: torch.Tensor) -> float:
+        """[9] Freeze the backbone, add per-agent adapters, optimise only them. Returns the max
+        change of the actor's output on a probe batch (0 up to float rounding)."""
+        nonlocal actor_optimizer, phase
+        starts = torch.zeros(1, probe_obs.shape[0], device=device)
+        with torch.no_grad():
+            before = actor(probe_obs[None], probe_hidden, starts)
+            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers)
+            after = actor(probe_obs[None], probe_hidden, starts)
+        actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
+        phase = 2
+        return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
+
+    if args.pretrained and not resumed:
+        backbone, _, _ = load_checkpoint(args.pretrained)
+        check_compatible(backbone["arch"], architecture(spec, args), f"--pretrained {args.pretrained}")
+        if backbone["phase"] != 1:
+            raise ConfigError(f"--pretrained {args.pretrained}: expected a PS (phase 1) checkpoint")
+        actor.load_state_dict(backbone["actor"])
+        critic.load_state_dict(backbone["critic"])
+        value_norm.load_state_dict(backbone["value_norm"])
+        critic_optimizer.load_state_dict(backbone["critic_optimizer"])
+
+    # ---- Run folder, logger ----------------------------------------------------------------------
+    if resumed:
+        run_dir = Path(args.resume)
+        backbone, adapters, env_state = resumed
+        check_compatible(backbone["arch"], architecture(spec, args), f"--resume {args.resume}")
+        if adapters:
+            load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
+            actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
+        actor.load_state_dict(backbone["actor"], strict=False)
+        critic.load_state_dict(backbone["critic"])
+        value_norm.load_state_dict(backbone["value_norm"])
+        actor_optimizer.load_state_dict(backbone["actor_optimizer"])
+        critic_optimizer.load_state_dict(backbone["critic_optimizer"])
+        phase, global_step, iteration = backbone["phase"], backbone["global_step"], backbone["iteration"]
+        set_rng_state(backbone["rng"])
+        order_rng.bit_generator.state = backbone["order_rng"]
+    else:
+        run_name = args.run_name or f"{args.env}__{ALGO}__{method_name(args)}__{args.seed}__{int(time.time())}"
+        run_dir = Path(args.runs_dir) / run_name
+        if (run_dir / "checkpoints").exists():
+            raise ConfigError(f"run folder {str(run_dir)!r} already has checkpoints: use --resume {run_dir}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        env_state = None
+    # A resumed run writes a new CSV file: SB3's CSV writer truncates the file it opens.
+    csv_name = f"progress_resumed_at_{global_step}.csv" if resumed else "progress.csv"
+    formats = [CSVOutputFormat(str(run_dir / csv_name)), TensorBoardOutputFormat(str(run_dir))]
+    if not args.progress_bar:
+        formats.append(HumanOutputFormat(sys.stdout))
+    logger = Logger(str(run_dir), formats)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ConfigError("--track needs Weights & Biases: pip install wandb") from None
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=asdict(args), sync_tensorboard=True)
+
+    # ---- Vectorised envs (restored exactly on resume) ---------------------------------------------
+    if env_state is not None and args.vec_env == "dummy":
+        vec_env = make_vec_env(args.env, E, args.seed, env_fns=[lambda e=e: e for e in env_state["envs"]])
+        next_obs, next_starts = env_state["next_obs"], env_state["next_starts"]
+        hidden = torch.as_tensor(env_state["hidden"], device=device)
+        recent_returns, recent_wins = env_state["recent_returns"], env_state["recent_wins"]
+    else:
+        vec_env = make_vec_env(args.env, E, args.seed + 1000 * iteration, args.vec_env)
+        next_obs, next_starts = vec_env.reset(), np.ones(E, np.float32)
+        hidden = actor.initial_state(E, device)
+        recent_returns, recent_wins = deque(maxlen=20), deque(maxlen=20)
+    eval_env = probe_env
+
+    if args.pretrained and phase == 1:
+        diff = start_lora_phase(torch.as_tensor(next_obs["obs"], device=device), hidden)
+        logger.record("lora/switch_max_output_diff", diff)
+
+    buffer = MultiAgentRolloutBuffer(
+        T, E, N, spec.obs_dim, spec.state_dim, spec.agent_action_space(), args.hidden_size, args.gamma, args.gae_lambda
+    )
+
+    def save(final_step: int) -> Path:
+        backbone = {
+            "algo": ALGO,
+            "args": asdict(args),
+            "arch": architecture(spec, args),
+            "actor": {k: v for k, v in actor.state_dict().items() if ".lora_" not in k},
+            "critic": critic.state_dict(),
+            "value_norm": value_norm.state_dict(),
+            "actor_optimizer": actor_optimizer.state_dict(),
+            "critic_optimizer": critic_optimizer.state_dict(),
+            "phase": phase,
+            "global_step": final_step,
+            "iteration": iteration,
+            "rng": rng_state(),
+            "order_rng": order_rng.bit_generator.state,
+            "lora": {"rank": args.rank, "alpha": args.lora_alpha, "layers": list(args.lora_layers)},
+        }
+        envs_now = None
+        if args.vec_env == "dummy":
+            envs_now = {
+                "envs": vec_env.envs,
+                "next_obs": next_obs,
+                "next_starts": next_starts,
+                "hidden": hidden.cpu().numpy(),
+                "recent_returns": recent_returns,
+                "recent_wins": recent_wins,
+            }
+        return save_checkpoint(run_dir, final_step, backbone, lora_state_dict(actor) if phase == 2 else None, envs_now)
+
+    progress = tqdm(
+        total=args.total_timesteps, initial=global_step, unit="step", disable=not args.progress_bar, dynamic_ncols=True
+    )
+    next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
+    print(
+        f"run: {run_dir}  env: {args.env} ({N} agents)  method: {method_name(args)}  "
+        f"switch at: {args.switch_step if args.rank else '-'}",
+        file=sys.stderr,
+    )
+
+    with GracefulInterrupt() as interrupt:
+        while global_step < args.total_timesteps and not interrupt.requested:
+            iteration_start = time.perf_counter()
+            if phase == 1 and args.rank > 0 and global_step >= args.switch_step:
+                diff = start_lora_phase(torch.as_tensor(next_obs["obs"], device=device), hidden)
+                logger.record("lora/switch_max_output_diff", diff)
+                tqdm.write(
+                    f"step {global_step}: switched to LoRA fine-tuning (rank {args.rank}); "
+                    f"max policy output change {diff:.2e}"
+                )
+
+            # ---- Rollout [4] ----------------------------------------------------------------------------
+            buffer.reset()
+            finished_returns, finished_wins = [], []
+            for _ in range(T):
+                obs = torch.as_tensor(next_obs["obs"], device=device)
+                state = torch.as_tensor(next_obs["state"], device=device)
+                masks = next_obs.get("action_mask")
+                with torch.no_grad():
+                    out, log_std, new_hidden = actor(
+                        obs[None], hidden, torch.as_tensor(next_starts, device=device)[None]
+                    )
+                    dist = action_distribution(
+                        out[0],
+                        None if log_std is None else log_std[0],
+                        None if masks is None else torch.as_tensor(masks, device=device),
+                    )
+                    actions = dist.get_actions()
+                    log_probs = dist.log_prob(actions).reshape(E, N)
+                    values_norm = critic(state)
+                    values = value_norm.denormalize(values_norm)
+                actions = actions.reshape(E, N) if spec.discrete else actions.reshape(E, N, -1)
+                step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec))
+                rewards = np.repeat(rewards[:, None], N, axis=1).astype(np.float32)
+                for e, info in enumerate(infos):
+                    if dones[e] and info.get("TimeLimit.truncated", False):  # [5] bootstrap at time limits
+                        final_state = torch.as_tensor(info["terminal_observation"]["state"], device=device)
+                        with torch.no_grad():
+                            final_value = value_norm.denormalize(critic(final_state)).cpu().numpy()
+                        rewards[e] += args.gamma * final_value
+                    if "episode" in info:
+                        finished_returns.append(float(info["episode"]["r"]))
+                        if "battle_won" in info:
+                            finished_wins.append(float(info["battle_won"]))
+                buffer.add_step(
+                    next_obs["obs"],
+                    actions.cpu().numpy(),
+                    rewards,
+                    next_starts,
+                    values,
+                    values_norm,
+                    log_probs,
+                    next_obs["state"],
+                    next_obs["alive"],
+                    masks,
+                    hidden,
+                )
+                next_obs, next_starts, hidden = step_obs, dones.astype(np.float32), new_hidden
+                global_step += E
+            recent_returns.extend(finished_returns)
+            recent_wins.extend(finished_wins)
+
+            with torch.no_grad():  # [5] GAE by SB3, on denormalised values
+                last_values = value_norm.denormalize(critic(torch.as_tensor(next_obs["state"], device=device)))
+            buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
+            rollout_s = time.perf_counter() - iteration_start
+
+            # ---- A2PO update: agent by agent [12] -------------------------------------------------------
+            update_start = time.perf_counter()
+            value_norm.update(buffer.per_agent(buffer.returns)[buffer.alive > 0])
+            plain_advantages, stored_values = buffer.per_agent(buffer.advantages), buffer.per_agent(buffer.values)
+            scores = agent_scores(plain_advantages, stored_values, buffer.alive)
+            order = agent_order(args.agent_order, scores, iteration, order_rng)
+            updated = np.zeros(N, bool)
+            stats = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "correction")}
+            actor_params = [p for p in actor.parameters() if p.requires_grad]
+            for position, agent, starts_turn in update_schedule(order, args.update_epochs, args.loop_order):
+                if starts_turn:
+                    preceding = updated & (np.arange(N) != agent)
+                    updated[agent] = True
+                    if preceding.any():  # [13] the already-updated agents' ratios under the current policy
+                        current = rollout_log_probs(actor, buffer, args.chunk_len, spec.discrete, device)
+                        log_ratios = (current - buffer.per_agent(buffer.log_probs)) * buffer.alive
+                        ratio_product = preceding_ratio(log_ratios, preceding)
+                        advantages = truncated_is_gae(
+                            buffer.per_agent(buffer.rewards)[..., agent],
+                            stored_values[..., agent],
+                            buffer.per_agent(buffer.episode_starts)[..., agent],
+                            last_values[:, agent].cpu().numpy(),
+                            next_starts,
+                            args.gamma,
+                            args.gae_lambda,
+                            ratio_product,
+                        )
+                    else:  # nothing changed yet: the rollout's own GAE (so one agent is exactly MAPPO)
+                        ratio_product = np.ones((T, E), np.float32)
+                        advantages = plain_advantages[..., agent]
+                    alive_adv = advantages[buffer.alive[..., agent] > 0]  # [6] normalise over alive steps only
+                    turn_advantages = np.zeros((T, E, N), np.float32)
+                    turn_advantages[..., agent] = (advantages - alive_adv.mean()) / (alive_adv.std() + 1e-8)
+                    correction = torch.as_tensor(
+                        to_chunks(preceding_correction(ratio_product, args.others_clip), args.chunk_len), device=device
+                    )
+                    agent_mask = torch.zeros(N, device=device)
+                    agent_mask[agent] = 1.0
+                    clip = agent_clip(args.clip_coef, position, N)  # [14]
+                for mb in buffer.recurrent_chunks(
+                    args.chunk_len, args.num_minibatches, advantages=turn_advantages, device=device
+                ):  # [7]
+                    mask = mb.alive * agent_mask  # [12] this agent's alive samples only
+                    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts)
+                    dist = action_distribution(out, log_std, mb.action_masks)
+                    new_log_probs = dist.log_prob(flat_actions(mb.actions, spec.discrete)).reshape(mb.alive.shape)
+                    entropy = dist.entropy().reshape(mb.alive.shape)
+                    log_ratio = new_log_probs - mb.old_log_probs
+                    ratio = log_ratio.exp()
+                    # [8] clipped surrogate of the corrected ratio [13], masked to this agent's alive steps [6]
+                    mb_correction = correction[:, mb.index, None]  # (L, B, 1): the same for every agent column
+                    surrogate = a2po_surrogate(ratio, mb_correction, mb.advantages, clip)
+                    policy_loss = -masked_mean(surrogate, mask)
+                    entropy_mean = masked_mean(entropy, mask)
+                    actor_loss = policy_loss - args.ent_coef * entropy_mean
+
+                    # The critic fits this agent's returns in its turn: over a whole update every sample trains it
+                    # --update-epochs times, as in MAPPO, and the same minibatches serve both losses.
+                    new_values = critic(mb.states)
+                    target = value_norm.normalize(mb.returns)
+                    clipped = mb.old_values_norm + (new_values - mb.old_values_norm).clamp(
+                        -args.value_clip, args.value_clip
+                    )
+                    value_loss = masked_mean(
+                        torch.max(
+                            F.huber_loss(new_values, target, reduction="none", delta=args.huber_delta),
+                            F.huber_loss(clipped, target, reduction="none", delta=args.huber_delta),
+                        ),
+                        mask,
+                    )
+                    if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
+                        raise NonFiniteLoss(
+                            f"non-finite loss at step {global_step} (policy {float(policy_loss)}, "
+                            f"value {float(value_loss)})"
+                        )
+
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    torch.nn.utils.clip_grad_norm_(actor_params, args.max_grad_norm)
+                    actor_optimizer.step()
+                    critic_optimizer.zero_grad()
+                    value_loss.backward()
+                    torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+                    critic_optimizer.step()
+
+                    with torch.no_grad():
+                        stats["policy_loss"].append(float(policy_loss))
+                        stats["value_loss"].append(float(value_loss))
+                        stats["entropy"].append(float(entropy_mean))
+                        stats["approx_kl"].append(float(masked_mean((ratio - 1) - log_ratio, mask)))
+                        stats["clipfrac"].append(
+                            float(masked_mean(((ratio * mb_correction - 1).abs() > clip).float(), mask))
+                        )
+                        stats["correction"].append(float(masked_mean(mb_correction, mask)))
+            update_s = time.perf_counter() - update_start
+            iteration += 1
+
+            # ---- Logging, evaluation [10], checkpoints [11] --------------------------------------------------
+            for key, values in stats.items():
+                logger.record(f"losses/{key}", float(np.mean(values)))
+            logger.record(
+                "losses/explained_variance",
+                float(explained_variance(buffer.values.flatten(), buffer.returns.flatten())),
+            )
+            if finished_returns:
+                logger.record("charts/episodic_return", float(np.mean(finished_returns)))
+            if finished_wins:
+                logger.record("charts/win_rate", float(np.mean(finished_wins)))
+            logger.record("charts/SPS", int(T * E / (time.perf_counter() - iteration_start)))
+            logger.record("time/rollout_s", rollout_s)
+            logger.record("time/update_s", update_s)
+            logger.record("params/actor_trainable", count_parameters(actor, trainable_only=True))
+            logger.record("params/trainable", count_parameters(actor, True) + count_parameters(critic, True))
+            logger.record("params/total", count_parameters(actor) + count_parameters(critic))
+            logger.record("phase", phase)
+            logger.record("time/total_timesteps", global_step)
+            logger.record("time/iterations", iteration)
+            if next_eval is not None and global_step >= next_eval or global_step >= args.total_timesteps:
+                result = evaluate(actor, eval_env, spec, args.eval_episodes, args.seed + 10_000, device)
+                for key, value in result.items():
+                    logger.record(f"eval/{key}", value)
+                tqdm.write(f"step {global_step}: eval " + ", ".join(f"{k} {v:.3f}" for k, v in result.items()))
+                next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
+            logger.dump(global_step)
+            progress.update(T * E)
+            postfix = {"SPS": int(T * E / (time.perf_counter() - iteration_start)), "phase": phase}
+            if recent_returns:
+                postfix["return"] = f"{np.mean(recent_returns):.2f}"
+            if recent_wins:
+                postfix["win"] = f"{np.mean(recent_wins):.2f}"
+            progress.set_postfix(postfix)
+            if iteration % args.save_interval == 0 or global_step >= args.total_timesteps or interrupt.requested:
+                save(global_step)
+
+    progress.close()
+    vec_env.close()
+    logger.close()
+    status = "interrupted" if interrupt.requested else "done"
+    print(f"{status}: {global_step} steps; checkpoint in {run_dir / 'checkpoints'}", file=sys.stderr)
+    return run_dir
+
+
+def eval_only(args: Args) -> Path:
+    """[10] Load a checkpoint, merge the adapters and evaluate deterministically."""
+    if not args.checkpoint:
+        raise ConfigError("--eval-only needs --checkpoint RUN_DIR_OR_FOLDER")
+    backbone, adapters, _ = load_checkpoint(args.checkpoint)
+    saved = Args(**backbone["args"])
+    render_mode = "rgb_array" if args.capture_gif else None
+    try:
+        env = make_array_env(saved.env, render_mode=render_mode)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    spec = EnvSpec.of(env)
+    check_compatible(backbone["arch"], architecture(spec, saved), f"--checkpoint {args.checkpoint}")
+    actor = make_actor(spec, saved, torch.device(args.device))
+    if adapters:
+        load_lora_state_dict(actor, adapters)
+    actor.load_state_dict(backbone["actor"], strict=False)
+    frames: list | None = [] if args.capture_gif else None
+    result = evaluate(
+        actor, env, spec, 1 if args.capture_gif else args.eval_episodes, args.seed + 10_000, args.device, frames
+    )
+    print(
+        f"eval ({saved.env}, {method_name(saved)}, step {backbone['global_step']}): "
+        + ", ".join(f"{k} {v:.3f}" for k, v in result.items())
+    )
+    if frames:
+        path = write_gif(frames, Path(args.checkpoint) / f"eval_{backbone['global_step']}.gif")
+        print(f"wrote {path}")
+    return Path(args.checkpoint)
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    try:
+        main(cli_args)
+    except ConfigError as err:
+        sys.exit(f"error: {err}")
+    except NonFiniteLoss as err:
+        sys.exit(f"error: {err}; stopped, the last good checkpoint is kept")
