@@ -202,9 +202,18 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         args = replace(args, lora_alpha=float(max(args.rank, 1)))
     checks = [
         (args.rank >= 0, f"--rank must be >= 0, got {args.rank}"),
+        (0 < args.clip_coef < 1, f"--clip-coef must lie in (0, 1), got {args.clip_coef}"),
         (args.lora_alpha > 0, f"--lora-alpha must be > 0, got {args.lora_alpha}"),
         (args.total_timesteps > 0, f"--total-timesteps must be > 0, got {args.total_timesteps}"),
         (args.num_envs > 0, f"--num-envs must be > 0, got {args.num_envs}"),
+        (args.hidden_size > 0, f"--hidden-size must be > 0, got {args.hidden_size}"),
+        (args.save_interval > 0, f"--save-interval must be > 0, got {args.save_interval}"),
+        (args.eval_interval >= 0, f"--eval-interval must be >= 0, got {args.eval_interval}"),
+        (args.eval_episodes > 0, f"--eval-episodes must be > 0, got {args.eval_episodes}"),
+        (
+            args.value_clip > 0 and args.huber_delta > 0 and args.max_grad_norm > 0,
+            "--value-clip, --huber-delta and --max-grad-norm must be > 0",
+        ),
         (
             args.chunk_len > 0 and args.num_steps % args.chunk_len == 0,
             f"--num-steps ({args.num_steps}) must be a positive multiple of --chunk-len ({args.chunk_len})",
@@ -546,11 +555,12 @@ def main(args: Args) -> Path:
             iteration += 1
 
             # ---- Logging, evaluation [10], checkpoints [11] --------------------------------------------------
-            for key, values in stats.items():
-                logger.record(f"losses/{key}", float(np.mean(values)))
+            alive_rows = buffer.alive.reshape(T, E * N) > 0  # dead agents are left out, as in the losses
+            for key, history in stats.items():
+                logger.record(f"losses/{key}", float(np.mean(history)))
             logger.record(
                 "losses/explained_variance",
-                float(explained_variance(buffer.values.flatten(), buffer.returns.flatten())),
+                float(explained_variance(buffer.values[alive_rows], buffer.returns[alive_rows])),
             )
             if finished_returns:
                 logger.record("charts/episodic_return", float(np.mean(finished_returns)))

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-BUDGETS = {"3m": 200_000, "2s3z": 300_000, "halfcheetah2x3": 300_000, "walker3x2": 300_000}
+BUDGETS = {"3m": 200_000, "2s3z": 200_000, "halfcheetah2x3": 200_000, "walker3x2": 200_000}
 METHODS = {  # name -> extra flags
     "ps": [],
     "ps+lora": ["--rank", "8"],

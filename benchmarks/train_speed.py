@@ -1,0 +1,163 @@
+"""Training speed and size of each method, measured side by side in one run.
+
+    python benchmarks/train_speed.py              # about 3 minutes on 2 cores
+    python benchmarks/train_speed.py --quick      # a smoke run
+
+Prints four tables:
+ 1. training SPS of the MAPPO script vs the SPS of stepping the same vec envs with random actions
+    (goal >= 0.6);
+ 2. update time (`time/update_s`) of PS+LoRA (phase-2 iterations) and NPS relative to PS, and of
+    A2PO relative to MAPPO (goal PS+LoRA <= 1.2x);
+ 3. per-env-step actor inference: merged adapters vs PS (goal <= 1.05x);
+ 4. actor parameters (total / trainable) of each method, on the env and vs the number of agents
+    (the paper's Figure 3 (1)).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _scripts import load_script  # noqa: E402
+
+from sb3_lorasa.common import EnvSpec, make_array_env, make_vec_env  # noqa: E402
+from sb3_lorasa.lora import add_lora, count_parameters, merge_lora  # noqa: E402
+from sb3_lorasa.networks import RecurrentActor  # noqa: E402
+
+mappo = load_script("mappo_lora")
+
+
+def run_script(module, env: str, steps: int, runs_dir: str, name: str, **flags) -> list[dict]:
+    args = module.Args(env=env, total_timesteps=steps, eval_interval=0, eval_episodes=1, progress_bar=False,
+                       runs_dir=runs_dir, run_name=name, save_interval=10**9, **flags)
+    module.main(args)
+    with open(Path(runs_dir) / name / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def column(rows: list[dict], key: str, phase: int | None = None) -> list[float]:
+    return [float(r[key]) for r in rows[1:]  # the first iteration pays for warm-up
+            if r.get(key) and (phase is None or int(float(r["phase"])) == phase)]
+
+
+def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
+    vec_env = make_vec_env(env, num_envs, seed)
+    spec = EnvSpec.of(make_array_env(env))
+    obs = vec_env.reset()
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    for _ in range(steps // num_envs):
+        if spec.discrete:  # a uniformly random legal action per agent
+            scores = rng.random(obs["action_mask"].shape) * obs["action_mask"]
+            actions = scores.argmax(-1)
+        else:
+            actions = rng.uniform(spec.action_low, spec.action_high, (num_envs, *spec.action_low.shape))
+        obs, _, _, _ = vec_env.step(actions)
+    vec_env.close()
+    return steps / (time.perf_counter() - start)
+
+
+def inference_ms(actor: RecurrentActor, num_envs: int, repeats: int) -> float:
+    obs = torch.randn(1, num_envs, actor.n_agents, actor.fc1.in_features - actor.n_agents)
+    hidden = actor.initial_state(num_envs)
+    starts = torch.zeros(1, num_envs)
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(100):
+                actor(obs, hidden, starts)
+            times.append((time.perf_counter() - t0) * 10)  # ms per call
+    return statistics.median(times)
+
+
+def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tuple[int, int]]:
+    """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor."""
+    sizes = {}
+    for method, sharing, lora in [("PS", "ps", False), ("NPS", "nps", False), ("MTL", "mtl", False),
+                                  ("SePS", "seps", False), ("PS+LoRA", "ps", True), ("SePS+LoRA", "seps", True)]:
+        actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, 64, sharing, clusters)
+        if lora:
+            add_lora(actor, rank)
+        sizes[method] = (count_parameters(actor), count_parameters(actor, trainable_only=True))
+    return sizes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=["3m", "2s3z", "halfcheetah2x3"])
+    parser.add_argument("--steps", type=int, default=16_000, help="env steps per training run")
+    parser.add_argument("--quick", action="store_true")
+    opts = parser.parse_args()
+    steps = 3_200 if opts.quick else opts.steps
+    torch.set_num_threads(1)
+    a2po = None
+    if (Path(mappo.__file__).parent / "a2po_lora.py").exists():
+        a2po = load_script("a2po_lora")
+
+    speed_rows, update_rows = [], []
+    with tempfile.TemporaryDirectory() as runs_dir:
+        for env in opts.envs:
+            ps = run_script(mappo, env, steps, runs_dir, f"{env}-ps")
+            lora = run_script(mappo, env, steps, runs_dir, f"{env}-lora", rank=8, switch_step=steps // 4)
+            nps = run_script(mappo, env, steps, runs_dir, f"{env}-nps", sharing="nps")
+            train_sps = statistics.median(column(ps, "charts/SPS"))
+            random_sps = random_stepping_sps(env, 8, steps)
+            speed_rows.append((env, train_sps, random_sps))
+            ps_update = statistics.median(column(ps, "time/update_s"))
+            row = [env, ps_update, statistics.median(column(lora, "time/update_s", phase=2)) / ps_update,
+                   statistics.median(column(nps, "time/update_s")) / ps_update]
+            if a2po is not None:
+                a2po_rows = run_script(a2po, env, steps, runs_dir, f"{env}-a2po")
+                row.append(statistics.median(column(a2po_rows, "time/update_s")) / ps_update)
+            update_rows.append(row)
+
+    print("\n## 1. Training SPS vs random-action stepping (MAPPO PS, 8 envs, one torch thread)\n")
+    print("| env | training SPS | random-action SPS | ratio (goal >= 0.6) |\n|---|---:|---:|---:|")
+    for env, train_sps, random_sps in speed_rows:
+        print(f"| {env} | {train_sps:,.0f} | {random_sps:,.0f} | {train_sps / random_sps:.2f} |")
+
+    print("\n## 2. Update time per iteration, relative to MAPPO PS\n")
+    header = "| env | PS update (s) | PS+LoRA / PS (goal <= 1.2) | NPS / PS |"
+    print(header + (" A2PO PS / MAPPO PS |" if a2po else ""))
+    print("|---|---:|---:|---:|" + ("---:|" if a2po else ""))
+    for row in update_rows:
+        print(f"| {row[0]} | {row[1]:.3f} | " + " | ".join(f"{x:.2f}x" for x in row[2:]) + " |")
+
+    print("\n## 3. Actor inference per env step (8 envs, ms per call), merged LoRA vs PS\n")
+    print("| env | agents | PS | merged PS+LoRA | ratio (goal <= 1.05) |\n|---|---:|---:|---:|---:|")
+    repeats = 5 if opts.quick else 15
+    for env in opts.envs:
+        spec = EnvSpec.of(make_array_env(env))
+        torch.manual_seed(0)
+        ps_actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete)
+        merged = merge_lora(add_lora(RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete), 8))
+        ps_ms, merged_ms = inference_ms(ps_actor, 8, repeats), inference_ms(merged, 8, repeats)
+        print(f"| {env} | {spec.n_agents} | {ps_ms:.3f} | {merged_ms:.3f} | {merged_ms / ps_ms:.2f}x |")
+
+    print("\n## 4. Actor parameters (total / trainable), rank 8, SePS with 2 clusters\n")
+    methods = list(actor_sizes(EnvSpec.of(make_array_env("3m")), 8, [0, 0, 1]))
+    print("| setting | " + " | ".join(methods) + " |\n|---|" + "---:|" * len(methods))
+    for env in opts.envs:
+        spec = EnvSpec.of(make_array_env(env))
+        clusters = [0] * (spec.n_agents // 2) + [1] * (spec.n_agents - spec.n_agents // 2)
+        sizes = actor_sizes(spec, 8, clusters)
+        print(f"| {env} ({spec.n_agents} agents) | " + " | ".join(f"{t:,} / {tr:,}" for t, tr in sizes.values()) + " |")
+    for n_agents in (2, 4, 8, 16, 32):
+        spec = EnvSpec(n_agents, 64, 128, True, 16)  # a synthetic SMAC-sized agent
+        sizes = actor_sizes(spec, 8, [i % 2 for i in range(n_agents)])
+        print(f"| {n_agents} agents, obs 64, 16 actions | "
+              + " | ".join(f"{t:,} / {tr:,}" for t, tr in sizes.values()) + " |")
+
+
+if __name__ == "__main__":
+    main()
