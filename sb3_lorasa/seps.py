@@ -9,7 +9,7 @@ Before training, SePS (Christianos et al., 2021) groups agents by how the world 
 
 or `seps_clusters("2s3z", n_envs=4, steps=200, seed=0)` for all three steps. The embedding of an
 agent is the mean of a VAE encoder that maps the agent's one-hot id to a latent from which a decoder
-predicts the agent's next observation and reward given its observation and action; k-means then
+predicts the agent's next observation and reward given its action (see below); k-means then
 clusters the embeddings, with k chosen by silhouette score unless given.
 
 One departure from SePS: the decoder sees the agent's action but not its observation. Combat
