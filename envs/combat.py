@@ -26,13 +26,14 @@ enemy medivacs heal the most damaged team-mate in sight and otherwise follow the
 
 PettingZoo conventions: an agent that dies is terminated on that step and leaves `env.agents`;
 at the end of an episode (win, loss, draw or time limit) every agent in that step's infos gets
-`battle_won` and `episode = {"r": return, "l": length}`. Illegal input raises ValueError.
+`battle_won` and `episode = {"r": return, "l": length}`. Illegal input raises ValueError;
+`illegal_action="noop"` instead replaces unavailable actions (for learners that ignore masks).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 from gymnasium import spaces
@@ -115,6 +116,7 @@ GAME_SECONDS_PER_STEP = 8 / 22.4  # SMAC: 8 game loops per agent step, 22.4 loop
 REWARD_DEATH = 10.0
 REWARD_WIN = 200.0
 MAX_EPISODE_RETURN = 20.0
+_STOP = 1  # the stop action (always legal for a live agent)
 
 
 def _expand(counts: tuple[tuple[str, int], ...] | dict[str, int], side: str) -> list[str]:
@@ -150,7 +152,16 @@ class CombatEnv(ParallelEnv):
     """SMAC-like battle of the allies (the agents) against the built-in AI's enemies, on a map
     of MAPS or (map_name=None) on unit counts such as
     `allies={"stalker": 2, "zealot": 3}, enemies={"zealot": 5}, episode_limit=120`.
-    `ticks_per_step` game ticks simulate one agent step (8 / 22.4 s of game time)."""
+    `ticks_per_step` game ticks simulate one agent step (8 / 22.4 s of game time).
+
+    `illegal_action` says what `step` does with an action the masks rule out: "raise" (the
+    default) raises ValueError; "noop" replaces an unavailable action of a live agent (a
+    masked-out move or attack, or no-op) by stop (1) and any other action of a dead agent by
+    no-op (0), and steps on. "noop" is meant for learners that ignore the masks, such as plain SB3 PPO
+    through SuperSuit (with `black_death_v3`, which keeps the agent set fixed); the policy then
+    learns that such actions do nothing. Input that is wrong rather than merely masked out
+    still raises in both modes: unknown agents, non-integer or out-of-range actions, and a
+    missing action for a live agent."""
 
     metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
 
@@ -163,12 +174,17 @@ class CombatEnv(ParallelEnv):
         episode_limit: int | None = None,
         render_mode: str | None = None,
         ticks_per_step: int = 8,
+        illegal_action: Literal["raise", "noop"] = "raise",
     ) -> None:
         map_name, allies, enemies, episode_limit = _resolve_map(map_name, allies, enemies, episode_limit)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if episode_limit < 1 or ticks_per_step < 1:
             raise ValueError(f"episode_limit and ticks_per_step must be >= 1, got {episode_limit}, {ticks_per_step}")
+        if illegal_action not in ("raise", "noop"):
+            raise ValueError(f"illegal_action must be 'raise' or 'noop', got {illegal_action!r}")
+        self.illegal_action = illegal_action
+        self._replace_illegal = illegal_action == "noop"
         self.map_name = map_name
         self.render_mode = render_mode
         self.episode_limit = int(episode_limit)
@@ -335,18 +351,21 @@ class CombatEnv(ParallelEnv):
         return obs, masks
 
     def _parse_actions(self, actions: dict[str, int]) -> np.ndarray:
-        """Actions of all agents as an int64 array (dead agents: no-op); raise on illegal input."""
+        """Actions of all agents as an int64 array (dead agents: no-op); raise on illegal input
+        (with illegal_action="noop": replace masked-out actions, raise on the rest)."""
         if actions.keys() - self.agents:
             for agent, action in actions.items():
                 if agent not in self._index:
                     raise ValueError(f"action {action!r} for unknown agent {agent!r}")
-                if agent not in self.agents and action != 0:
+                if agent not in self.agents and action != 0 and not self._replace_illegal:
                     raise ValueError(f"action {action!r} for agent {agent!r}: the agent is dead, only no-op (0) is legal")
         try:
             acts = np.array([actions.get(agent, 0) for agent in self.possible_agents], dtype=np.int64)
         except (TypeError, ValueError):
             raise ValueError(f"actions must be integers, got {actions!r}") from None
         bad = K.first_illegal(acts, self._masks)
+        if bad >= 0 and self._replace_illegal:  # off the hot path: only when some action is illegal
+            bad = self._replace_masked(acts, actions)
         if bad >= 0:
             agent, action = self.possible_agents[bad], acts[bad]
             if agent in self.agents and agent not in actions:
@@ -359,6 +378,19 @@ class CombatEnv(ParallelEnv):
                 reason = f"unavailable (legal: {np.flatnonzero(self._masks[bad]).tolist()})"
             raise ValueError(f"action {action} for agent {agent!r}: {reason}")
         return acts
+
+    def _replace_masked(self, acts: np.ndarray, actions: dict[str, int]) -> int:
+        """illegal_action="noop": in place, a masked-out action becomes stop (live agent) or no-op
+        (dead agent). Returns the first agent whose input is wrong beyond the masks (out of range,
+        or a live agent without an action; acts is then half done), -1 if none."""
+        masks, n_actions = self._masks, self.n_actions
+        for i, agent in enumerate(self.possible_agents):
+            action = acts[i]
+            if not 0 <= action < n_actions or (masks[i, 0] == 0 and agent not in actions):
+                return i
+            if masks[i, action] == 0:
+                acts[i] = 0 if masks[i, 0] else _STOP
+        return -1
 
     def _formation(self, n: int, x: float, y: float, backward: float) -> np.ndarray:
         """Columns of up to FORMATION_ROWS units around (x, y), extending away from the enemy;

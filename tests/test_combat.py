@@ -189,6 +189,84 @@ def test_bad_input_raises_value_error() -> None:
     env.step(ok)  # the failed calls changed nothing
 
 
+# --- illegal_action="noop": for learners that ignore the masks ------------------------------------
+def test_noop_replaces_illegal_actions_and_raise_still_raises() -> None:
+    noop, strict = make_env("3m", illegal_action="noop"), combat_env("3m")
+    assert (noop.illegal_action, strict.illegal_action) == ("noop", "raise")
+    _, infos = noop.reset(seed=0)
+    strict.reset(seed=0)
+    assert infos["agent_0"]["action_mask"][6] == 0 and infos["agent_0"]["action_mask"][1] == 1
+    ok = {a: 1 for a in strict.agents}
+    for illegal in ({**ok, "agent_0": 6}, {**ok, "agent_1": 0}):  # an out-of-range attack, a live no-op
+        with pytest.raises(ValueError, match="unavailable|no-op is only legal"):
+            strict.step(illegal)
+        obs, *_ = noop.step(illegal)
+        want, *_ = strict.step(ok)  # the same as stop, recorded as stop in the state
+        for agent in ok:
+            np.testing.assert_array_equal(obs[agent], want[agent])
+        np.testing.assert_array_equal(noop.state(), strict.state())
+    # Wrong input, not merely masked out, raises in both modes.
+    with pytest.raises(ValueError, match="out of range"):
+        noop.step({**ok, "agent_2": 99})
+    with pytest.raises(ValueError, match="no action given"):
+        noop.step({"agent_0": 1, "agent_1": 1})
+    with pytest.raises(ValueError, match="unknown agent"):
+        noop.step({**ok, "agent_7": 1})
+    with pytest.raises(ValueError, match="illegal_action must be"):
+        combat_env("3m", illegal_action="stop")
+
+
+def test_noop_gives_dead_agents_no_op() -> None:
+    envs = [combat_env(allies={"marine": 2}, enemies={"stalker": 3}, episode_limit=100, illegal_action=mode)
+            for mode in ("noop", "raise")]
+    for env in envs:
+        env.reset(seed=0)
+    while len(envs[1].agents) == 2:
+        for env in envs:
+            env.step({a: 1 for a in env.agents})
+    assert envs[0].agents == envs[1].agents
+    if envs[1].agents:  # one marine died, the other lives on
+        live, dead = envs[1].agents[0], ({"agent_0", "agent_1"} - set(envs[1].agents)).pop()
+        with pytest.raises(ValueError, match=f"{dead}.*dead"):
+            envs[1].step({live: 1, dead: 6})
+        envs[0].step({live: 1, dead: 6})
+        envs[1].step({live: 1, dead: 0})
+        np.testing.assert_array_equal(envs[0].state(), envs[1].state())
+
+
+def _black_death(env):
+    """`ss.black_death_v3(env)`, with the end of an episode fixed: SuperSuit <= 3.11.0 ANDs the
+    terminations and truncations (fixed upstream by SuperSuit PR #265), so a won, lost or timed-out
+    episode never reports done and the vec env's next step finds an env without live agents."""
+    from supersuit.multiagent_wrappers.black_death import black_death_par
+
+    class BlackDeath(black_death_par):
+        def step(self, actions: dict) -> tuple:
+            obs, rewards, terms, truncs, infos = super().step(actions)
+            if self.agents and not self.env.agents:  # the episode ended, the wrapper missed it
+                terms = truncs = dict.fromkeys(self.agents, True)
+                self.agents.clear()
+            return obs, rewards, terms, truncs, infos
+
+    return BlackDeath(env)
+
+
+def test_supersuit_sb3_ppo() -> None:
+    """The classic PettingZoo -> SuperSuit -> SB3 pipeline: black death keeps the agent set fixed,
+    "noop" lets plain (mask-ignoring) PPO act."""
+    import supersuit as ss
+    from stable_baselines3 import PPO
+
+    venv = ss.pettingzoo_env_to_vec_env_v1(_black_death(make_env("3m", illegal_action="noop")))
+    venv = ss.concat_vec_envs_v1(venv, 2, num_cpus=0, base_class="stable_baselines3")
+    assert venv.num_envs == 2 * 3
+    # No PPO(seed=...): it calls venv.seed(), which SuperSuit's ConcatVecEnv lacks under SB3 >= 2.
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, device="cpu")
+    model.learn(total_timesteps=256)  # two rollouts of 32 steps per env copy: past the 60-step episode limit
+    assert model.ep_info_buffer  # episodes ended (our infos carry "episode") and the envs were reset
+    venv.close()
+
+
 # --- properties over seeds and random legal play ------------------------------------------------
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(map_name=st.sampled_from(list(MAPS)), seed=st.integers(0, 2**31 - 1), limit=st.integers(1, 60))
