@@ -35,15 +35,18 @@ Implementation details (the numbers mark the code below):
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with the default dummy vec env) the envs themselves,
      so a resumed run continues exactly.
-[12] A2PO: agents are updated one after another (`agent_order`); each turn's losses cover only
+[12] SePS (`--sharing seps`): before training, agents are clustered from the transitions of a
+     random policy (sb3_lorasa/seps.py), one network per cluster (`n_groups = k`); the clusters are
+     logged and saved in the checkpoint, and resumed / pretrained runs reuse them.
+[13] A2PO: agents are updated one after another (`agent_order`); each turn's losses cover only
      that agent's samples. With PS the turn still updates the shared weights; in phase 2 it
      updates only that agent's adapters, since they get no gradient from other agents' samples.
-[13] At the start of agent i's turn the current policy recomputes all agents' log-probs in one
+[14] At the start of agent i's turn the current policy recomputes all agents' log-probs in one
      batched forward; the already-updated agents' ratio product w gives agent i's advantage by a
      truncated importance-weighted GAE (traces lambda * min(1, w)) and its correction
      clip(w, 1 - others_clip, 1 + others_clip), detached.
-[14] The k-th agent of the order clips its corrected ratio at eps * (0.5 * k / N + 0.5).
-[15] Loop orders: `agent` (each agent runs all epochs, then the next) or `ppo` (every epoch loops
+[15] The k-th agent of the order clips its corrected ratio at eps * (0.5 * k / N + 0.5).
+[16] Loop orders: `agent` (each agent runs all epochs, then the next) or `ppo` (every epoch loops
      over the agents). One agent reduces every A2PO piece to MAPPO's (tests/test_a2po.py).
 """
 
@@ -88,6 +91,7 @@ from sb3_lorasa.common import (
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+from sb3_lorasa.seps import seps_clusters
 
 ALGO = "a2po"
 
@@ -116,7 +120,7 @@ class Args:
     update_epochs: int | None = None
     """epochs per update (default: 5, Ant 8)"""
     clip_coef: float = 0.2
-    """surrogate clipping coefficient (of the last agent in the order; earlier agents clip tighter [14])"""
+    """surrogate clipping coefficient (of the last agent in the order; earlier agents clip tighter [15])"""
     others_clip: float | None = None
     """clip range of the already-updated agents' ratio product (default: --clip-coef / 2)"""
     agent_order: Literal["semi-greedy", "random", "cyclic"] = "semi-greedy"
@@ -137,8 +141,11 @@ class Args:
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
-    sharing: Literal["ps", "nps", "mtl"] = "ps"
-    """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head"""
+    sharing: Literal["ps", "nps", "mtl", "seps"] = "ps"
+    """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head;
+    seps: one network per cluster of agents [12]"""
+    seps_k: int | None = None
+    """number of SePS clusters (default: chosen by silhouette score)"""
     rank: int = 0
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
@@ -288,15 +295,33 @@ def method_name(args: Args) -> str:
     return args.sharing + (f"+lora{args.rank}" if args.rank else "")
 
 
-def make_actor(spec: EnvSpec, args: Args, device: torch.device) -> RecurrentActor:
+def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[int] | None = None) -> RecurrentActor:
     return RecurrentActor(
-        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing
+        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing, clusters
     ).to(device)
 
 
-def architecture(spec: EnvSpec, args: Args) -> dict:
+def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
     """What a checkpoint must share with this run to be loaded into it."""
-    return {"env": args.env, **spec.meta(), "hidden_size": args.hidden_size, "sharing": args.sharing}
+    return {
+        "env": args.env,
+        **spec.meta(),
+        "hidden_size": args.hidden_size,
+        "sharing": args.sharing,
+        "clusters": clusters,
+    }
+
+
+def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
+    """[12] SePS groups: those of the checkpoint this run continues, else clustered afresh."""
+    if args.sharing != "seps":
+        return None
+    if checkpoint is not None and checkpoint["arch"].get("clusters") is not None:
+        return checkpoint["arch"]["clusters"]
+    try:
+        return seps_clusters(args.env, seed=args.seed, k=args.seps_k)
+    except ValueError as err:
+        raise ConfigError(f"--sharing seps: {err}") from None
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -307,9 +332,9 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
-# ---- A2PO pieces [12]-[15], top-level so that tests can check each on hand-made arrays ----------------
+# ---- A2PO pieces [13]-[16], top-level so that tests can check each on hand-made arrays ----------------
 def agent_clip(clip: float, position: int, n_agents: int) -> float:
-    """[14] Clip range of the agent updated `position`-th (from 1) of `n_agents`; the last one gets `clip`."""
+    """[15] Clip range of the agent updated `position`-th (from 1) of `n_agents`; the last one gets `clip`."""
     return clip * (0.5 * position / n_agents + 0.5)
 
 
@@ -319,7 +344,7 @@ def preceding_ratio(log_ratios: np.ndarray, preceding: np.ndarray) -> np.ndarray
 
 
 def preceding_correction(ratio_product: np.ndarray, others_clip: float) -> np.ndarray:
-    """[13] P = clip(prod_j rho_j, 1 - others_clip, 1 + others_clip), a constant in agent i's loss."""
+    """[14] P = clip(prod_j rho_j, 1 - others_clip, 1 + others_clip), a constant in agent i's loss."""
     return np.clip(ratio_product, 1 - others_clip, 1 + others_clip)
 
 
@@ -358,7 +383,7 @@ def agent_order(kind: str, scores: np.ndarray, iteration: int, rng: np.random.Ge
 
 
 def update_schedule(order: list[int], update_epochs: int, loop_order: str) -> list[tuple[int, int, bool]]:
-    """[15] `(position in the order from 1, agent, starts a turn)` for each epoch, in the order they run."""
+    """[16] `(position in the order from 1, agent, starts a turn)` for each epoch, in the order they run."""
     if loop_order == "agent":
         return [(k + 1, agent, epoch == 0) for k, agent in enumerate(order) for epoch in range(update_epochs)]
     return [(k + 1, agent, True) for _ in range(update_epochs) for k, agent in enumerate(order)]
@@ -374,7 +399,7 @@ def truncated_is_gae(
     gae_lambda: float,
     ratio_product: np.ndarray | None = None,
 ) -> np.ndarray:
-    """[13] A_t = sum_l gamma^(l-t) (prod_{k=t+1..l} c_k) delta_l with traces c_k = lambda * min(1, w_k).
+    """[14] A_t = sum_l gamma^(l-t) (prod_{k=t+1..l} c_k) delta_l with traces c_k = lambda * min(1, w_k).
 
     Computed as A_t = delta_t + gamma * c_{t+1} * (1 - done) * A_{t+1}. Lambda enters only through the
     traces, so with all w = 1 (or None) this is SB3's GAE; boundaries are handled as SB3 does (time
@@ -413,7 +438,7 @@ def from_chunks(array: np.ndarray, num_envs: int) -> np.ndarray:
 def rollout_log_probs(
     actor: RecurrentActor, buffer: MultiAgentRolloutBuffer, chunk_len: int, discrete: bool, device: torch.device
 ) -> np.ndarray:
-    """[13] Log-probs `(T, E, N)` of the stored actions under the current actor: every chunk in one
+    """[14] Log-probs `(T, E, N)` of the stored actions under the current actor: every chunk in one
     batched forward, from the stored hidden states, as in training."""
     # A private generator: the chunks' order does not matter here, and the global RNG stream stays MAPPO's.
     mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device))
@@ -448,14 +473,18 @@ def main(args: Args) -> Path:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    order_rng = np.random.default_rng(args.seed)  # [12] the agent order's own stream, saved in checkpoints
+    order_rng = np.random.default_rng(args.seed)  # [13] the agent order's own stream, saved in checkpoints
     torch.set_num_threads(args.threads)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device(args.device)
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 
     # ---- Actor [1], critic and value normaliser [2] ---------------------------------------------
-    actor = make_actor(spec, args, device)
+    pretrained = load_checkpoint(args.pretrained)[0] if args.pretrained and not resumed else None
+    clusters = find_clusters(args, resumed[0] if resumed else pretrained)
+    if clusters is not None:
+        print(f"SePS clusters (group of each agent): {clusters}", file=sys.stderr)
+    actor = make_actor(spec, args, device, clusters)
     critic = Critic(spec.state_dim, N, args.hidden_size).to(device)
     value_norm = ValueNormalizer()
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -475,21 +504,20 @@ def main(args: Args) -> Path:
         phase = 2
         return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
 
-    if args.pretrained and not resumed:
-        backbone, _, _ = load_checkpoint(args.pretrained)
-        check_compatible(backbone["arch"], architecture(spec, args), f"--pretrained {args.pretrained}")
-        if backbone["phase"] != 1:
-            raise ConfigError(f"--pretrained {args.pretrained}: expected a PS (phase 1) checkpoint")
-        actor.load_state_dict(backbone["actor"])
-        critic.load_state_dict(backbone["critic"])
-        value_norm.load_state_dict(backbone["value_norm"])
-        critic_optimizer.load_state_dict(backbone["critic_optimizer"])
+    if pretrained is not None:
+        check_compatible(pretrained["arch"], architecture(spec, args, clusters), f"--pretrained {args.pretrained}")
+        if pretrained["phase"] != 1:
+            raise ConfigError(f"--pretrained {args.pretrained}: expected a phase-1 (no adapters) checkpoint")
+        actor.load_state_dict(pretrained["actor"])
+        critic.load_state_dict(pretrained["critic"])
+        value_norm.load_state_dict(pretrained["value_norm"])
+        critic_optimizer.load_state_dict(pretrained["critic_optimizer"])
 
     # ---- Run folder, logger ----------------------------------------------------------------------
     if resumed:
         run_dir = Path(args.resume)
         backbone, adapters, env_state = resumed
-        check_compatible(backbone["arch"], architecture(spec, args), f"--resume {args.resume}")
+        check_compatible(backbone["arch"], architecture(spec, args, clusters), f"--resume {args.resume}")
         if adapters:
             load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
             actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
@@ -546,7 +574,7 @@ def main(args: Args) -> Path:
         backbone = {
             "algo": ALGO,
             "args": asdict(args),
-            "arch": architecture(spec, args),
+            "arch": architecture(spec, args, clusters),
             "actor": {k: v for k, v in actor.state_dict().items() if ".lora_" not in k},
             "critic": critic.state_dict(),
             "value_norm": value_norm.state_dict(),
@@ -648,7 +676,7 @@ def main(args: Args) -> Path:
             buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
             rollout_s = time.perf_counter() - iteration_start
 
-            # ---- A2PO update: agent by agent [12] -------------------------------------------------------
+            # ---- A2PO update: agent by agent [13] -------------------------------------------------------
             update_start = time.perf_counter()
             value_norm.update(buffer.per_agent(buffer.returns)[buffer.alive > 0])
             plain_advantages, stored_values = buffer.per_agent(buffer.advantages), buffer.per_agent(buffer.values)
@@ -661,7 +689,7 @@ def main(args: Args) -> Path:
                 if starts_turn:
                     preceding = updated & (np.arange(N) != agent)
                     updated[agent] = True
-                    if preceding.any():  # [13] the already-updated agents' ratios under the current policy
+                    if preceding.any():  # [14] the already-updated agents' ratios under the current policy
                         current = rollout_log_probs(actor, buffer, args.chunk_len, spec.discrete, device)
                         log_ratios = (current - buffer.per_agent(buffer.log_probs)) * buffer.alive
                         ratio_product = preceding_ratio(log_ratios, preceding)
@@ -686,18 +714,18 @@ def main(args: Args) -> Path:
                     )
                     agent_mask = torch.zeros(N, device=device)
                     agent_mask[agent] = 1.0
-                    clip = agent_clip(args.clip_coef, position, N)  # [14]
+                    clip = agent_clip(args.clip_coef, position, N)  # [15]
                 for mb in buffer.recurrent_chunks(
                     args.chunk_len, args.num_minibatches, advantages=turn_advantages, device=device
                 ):  # [7]
-                    mask = mb.alive * agent_mask  # [12] this agent's alive samples only
+                    mask = mb.alive * agent_mask  # [13] this agent's alive samples only
                     out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts)
                     dist = action_distribution(out, log_std, mb.action_masks)
                     new_log_probs = dist.log_prob(flat_actions(mb.actions, spec.discrete)).reshape(mb.alive.shape)
                     entropy = dist.entropy().reshape(mb.alive.shape)
                     log_ratio = new_log_probs - mb.old_log_probs
                     ratio = log_ratio.exp()
-                    # [8] clipped surrogate of the corrected ratio [13], masked to this agent's alive steps [6]
+                    # [8] clipped surrogate of the corrected ratio [14], masked to this agent's alive steps [6]
                     mb_correction = correction[:, mb.index, None]  # (L, B, 1): the same for every agent column
                     surrogate = a2po_surrogate(ratio, mb_correction, mb.advantages, clip)
                     policy_loss = -masked_mean(surrogate, mask)
@@ -803,8 +831,9 @@ def eval_only(args: Args) -> Path:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     spec = EnvSpec.of(env)
-    check_compatible(backbone["arch"], architecture(spec, saved), f"--checkpoint {args.checkpoint}")
-    actor = make_actor(spec, saved, torch.device(args.device))
+    clusters = backbone["arch"].get("clusters")
+    check_compatible(backbone["arch"], architecture(spec, saved, clusters), f"--checkpoint {args.checkpoint}")
+    actor = make_actor(spec, saved, torch.device(args.device), clusters)
     if adapters:
         load_lora_state_dict(actor, adapters)
     actor.load_state_dict(backbone["actor"], strict=False)

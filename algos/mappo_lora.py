@@ -31,6 +31,9 @@ Implementation details (the numbers mark the code below):
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with the default dummy vec env) the envs themselves,
      so a resumed run continues exactly.
+[12] SePS (`--sharing seps`): before training, agents are clustered from the transitions of a
+     random policy (sb3_lorasa/seps.py), one network per cluster (`n_groups = k`); the clusters are
+     logged and saved in the checkpoint, and resumed / pretrained runs reuse them.
 """
 
 from __future__ import annotations
@@ -74,6 +77,7 @@ from sb3_lorasa.common import (
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+from sb3_lorasa.seps import seps_clusters
 
 ALGO = "mappo"
 
@@ -115,8 +119,11 @@ class Args:
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
-    sharing: Literal["ps", "nps", "mtl"] = "ps"
-    """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head"""
+    sharing: Literal["ps", "nps", "mtl", "seps"] = "ps"
+    """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head;
+    seps: one network per cluster of agents [12]"""
+    seps_k: int | None = None
+    """number of SePS clusters (default: chosen by silhouette score)"""
     rank: int = 0
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
@@ -250,15 +257,33 @@ def method_name(args: Args) -> str:
     return args.sharing + (f"+lora{args.rank}" if args.rank else "")
 
 
-def make_actor(spec: EnvSpec, args: Args, device: torch.device) -> RecurrentActor:
+def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[int] | None = None) -> RecurrentActor:
     return RecurrentActor(
-        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing
+        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing, clusters
     ).to(device)
 
 
-def architecture(spec: EnvSpec, args: Args) -> dict:
+def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
     """What a checkpoint must share with this run to be loaded into it."""
-    return {"env": args.env, **spec.meta(), "hidden_size": args.hidden_size, "sharing": args.sharing}
+    return {
+        "env": args.env,
+        **spec.meta(),
+        "hidden_size": args.hidden_size,
+        "sharing": args.sharing,
+        "clusters": clusters,
+    }
+
+
+def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
+    """[12] SePS groups: those of the checkpoint this run continues, else clustered afresh."""
+    if args.sharing != "seps":
+        return None
+    if checkpoint is not None and checkpoint["arch"].get("clusters") is not None:
+        return checkpoint["arch"]["clusters"]
+    try:
+        return seps_clusters(args.env, seed=args.seed, k=args.seps_k)
+    except ValueError as err:
+        raise ConfigError(f"--sharing seps: {err}") from None
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -299,7 +324,11 @@ def main(args: Args) -> Path:
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 
     # ---- Actor [1], critic and value normaliser [2] ---------------------------------------------
-    actor = make_actor(spec, args, device)
+    pretrained = load_checkpoint(args.pretrained)[0] if args.pretrained and not resumed else None
+    clusters = find_clusters(args, resumed[0] if resumed else pretrained)
+    if clusters is not None:
+        print(f"SePS clusters (group of each agent): {clusters}", file=sys.stderr)
+    actor = make_actor(spec, args, device, clusters)
     critic = Critic(spec.state_dim, N, args.hidden_size).to(device)
     value_norm = ValueNormalizer()
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -319,21 +348,20 @@ def main(args: Args) -> Path:
         phase = 2
         return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
 
-    if args.pretrained and not resumed:
-        backbone, _, _ = load_checkpoint(args.pretrained)
-        check_compatible(backbone["arch"], architecture(spec, args), f"--pretrained {args.pretrained}")
-        if backbone["phase"] != 1:
-            raise ConfigError(f"--pretrained {args.pretrained}: expected a PS (phase 1) checkpoint")
-        actor.load_state_dict(backbone["actor"])
-        critic.load_state_dict(backbone["critic"])
-        value_norm.load_state_dict(backbone["value_norm"])
-        critic_optimizer.load_state_dict(backbone["critic_optimizer"])
+    if pretrained is not None:
+        check_compatible(pretrained["arch"], architecture(spec, args, clusters), f"--pretrained {args.pretrained}")
+        if pretrained["phase"] != 1:
+            raise ConfigError(f"--pretrained {args.pretrained}: expected a phase-1 (no adapters) checkpoint")
+        actor.load_state_dict(pretrained["actor"])
+        critic.load_state_dict(pretrained["critic"])
+        value_norm.load_state_dict(pretrained["value_norm"])
+        critic_optimizer.load_state_dict(pretrained["critic_optimizer"])
 
     # ---- Run folder, logger ----------------------------------------------------------------------
     if resumed:
         run_dir = Path(args.resume)
         backbone, adapters, env_state = resumed
-        check_compatible(backbone["arch"], architecture(spec, args), f"--resume {args.resume}")
+        check_compatible(backbone["arch"], architecture(spec, args, clusters), f"--resume {args.resume}")
         if adapters:
             load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
             actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
@@ -389,7 +417,7 @@ def main(args: Args) -> Path:
         backbone = {
             "algo": ALGO,
             "args": asdict(args),
-            "arch": architecture(spec, args),
+            "arch": architecture(spec, args, clusters),
             "actor": {k: v for k, v in actor.state_dict().items() if ".lora_" not in k},
             "critic": critic.state_dict(),
             "value_norm": value_norm.state_dict(),
@@ -612,8 +640,9 @@ def eval_only(args: Args) -> Path:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     spec = EnvSpec.of(env)
-    check_compatible(backbone["arch"], architecture(spec, saved), f"--checkpoint {args.checkpoint}")
-    actor = make_actor(spec, saved, torch.device(args.device))
+    clusters = backbone["arch"].get("clusters")
+    check_compatible(backbone["arch"], architecture(spec, saved, clusters), f"--checkpoint {args.checkpoint}")
+    actor = make_actor(spec, saved, torch.device(args.device), clusters)
     if adapters:
         load_lora_state_dict(actor, adapters)
     actor.load_state_dict(backbone["actor"], strict=False)
