@@ -192,3 +192,21 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     backbone, _, _ = load_checkpoint(tmp_path / "nan")
     assert backbone["global_step"] == 200
     assert all(torch.isfinite(v).all() for v in backbone["actor"].values())
+
+
+@pytest.mark.slow
+def test_ps_learns_3m(tmp_path):
+    """PS reaches a greedy-evaluation win rate of at least 0.8 on 3m within 500k env steps
+    (about 5 minutes on one core)."""
+    args = mappo.Args(
+        env="3m",
+        seed=1,
+        total_timesteps=500_000,
+        eval_interval=0,
+        eval_episodes=32,
+        progress_bar=False,
+        runs_dir=str(tmp_path),
+        run_name="learn-3m",
+    )
+    rows = read_csv(mappo.main(args))
+    assert last(rows, "eval/win_rate") >= 0.8
