@@ -91,7 +91,6 @@ from sb3_lorasa.common import (
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
-from sb3_lorasa.seps import seps_clusters
 
 ALGO = "a2po"
 
@@ -318,6 +317,8 @@ def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
         return None
     if checkpoint is not None and checkpoint["arch"].get("clusters") is not None:
         return checkpoint["arch"]["clusters"]
+    from sb3_lorasa.seps import seps_clusters  # imports scikit-learn (seconds), so only for SePS runs
+
     try:
         return seps_clusters(args.env, seed=args.seed, k=args.seps_k)
     except ValueError as err:
@@ -476,6 +477,7 @@ def main(args: Args) -> Path:
     order_rng = np.random.default_rng(args.seed)  # [13] the agent order's own stream, saved in checkpoints
     torch.set_num_threads(args.threads)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.distributions.Distribution.set_default_validate_args(False)  # argument checks on every step are costly
     device = torch.device(args.device)
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 

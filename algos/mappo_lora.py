@@ -77,7 +77,6 @@ from sb3_lorasa.common import (
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
-from sb3_lorasa.seps import seps_clusters
 
 ALGO = "mappo"
 
@@ -280,6 +279,8 @@ def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
         return None
     if checkpoint is not None and checkpoint["arch"].get("clusters") is not None:
         return checkpoint["arch"]["clusters"]
+    from sb3_lorasa.seps import seps_clusters  # imports scikit-learn (seconds), so only for SePS runs
+
     try:
         return seps_clusters(args.env, seed=args.seed, k=args.seps_k)
     except ValueError as err:
@@ -320,6 +321,7 @@ def main(args: Args) -> Path:
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.distributions.Distribution.set_default_validate_args(False)  # argument checks on every step are costly
     device = torch.device(args.device)
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 
