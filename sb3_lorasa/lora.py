@@ -97,6 +97,12 @@ class AgentLinear(nn.Module):
         self.lora_A: nn.Parameter | None = None
         self.lora_B: nn.Parameter | None = None
         self.reset_parameters()
+        self._refresh_identity()
+        self.register_load_state_dict_post_hook(lambda module, incompatible: module._refresh_identity())
+
+    def _refresh_identity(self) -> None:
+        """Note whether agent i uses group i, so the forward can skip gathering `weight[group_of_agent]`."""
+        self.identity_groups = bool(torch.equal(self.group_of_agent.cpu(), torch.arange(self.n_agents)))
 
     def reset_parameters(self) -> None:
         """The same initialisation as `torch.nn.Linear`, for each group."""
@@ -146,6 +152,8 @@ class AgentLinear(nn.Module):
         """The weight each agent effectively uses, shape `(n_agents, out, in)`."""
         if self.n_groups == 1:  # a broadcast view is cheaper than gathering N copies
             base = self.weight[0].expand(self.n_agents, -1, -1)
+        elif self.identity_groups:
+            base = self.weight
         else:
             base = self.weight[self.group_of_agent]
         if self.lora_A is None:
@@ -157,6 +165,8 @@ class AgentLinear(nn.Module):
             return None
         if self.n_groups == 1:
             return self.bias[0].expand(self.n_agents, -1)
+        if self.identity_groups:
+            return self.bias
         return self.bias[self.group_of_agent]
 
     def effective_params(self) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -333,6 +343,7 @@ def merge_lora(module: nn.Module) -> nn.Module:
             layer.bias = nn.Parameter(bias.clone(), requires_grad=False)
         layer.n_groups = layer.n_agents
         layer.group_of_agent = torch.arange(layer.n_agents, device=weight.device)
+        layer._refresh_identity()
         layer.lora_A = layer.lora_B = None
         layer.lora_rank, layer.lora_alpha = 0, 0.0
     return merged

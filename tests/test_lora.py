@@ -20,6 +20,7 @@ GROUPINGS = {  # name -> (n_groups, group_of_agent)
     "ps": (1, None),
     "nps": (N_AGENTS, None),
     "grouped": (2, [0, 1, 1, 0]),
+    "permuted": (N_AGENTS, [1, 0, 3, 2]),
 }
 
 
@@ -73,6 +74,15 @@ def test_batched_forward_equals_per_agent_loop(grouping, lora):
     layer = make_linear(grouping, lora)
     x = torch.randn(7, 2, N_AGENTS, 5)
     torch.testing.assert_close(layer(x), loop_reference(layer, x), atol=1e-6, rtol=0)
+
+
+def test_group_table_loaded_from_a_state_dict_is_used():
+    """A layer's fast path for 'agent i uses group i' must follow a group table loaded later."""
+    permuted = make_linear("permuted", lora=False)
+    plain = make_linear("nps", lora=False)
+    plain.load_state_dict(permuted.state_dict())
+    x = torch.randn(5, N_AGENTS, 5)
+    torch.testing.assert_close(plain(x), loop_reference(permuted, x), atol=1e-6, rtol=0)
 
 
 def test_default_groups():
