@@ -1,5 +1,6 @@
-"""Import the training scripts in `algos/` (they are files, not an installed package)."""
+"""Helpers for the tests of the training scripts in `algos/` (files, not an installed package)."""
 
+import csv
 import importlib.util
 import sys
 from pathlib import Path
@@ -15,3 +16,30 @@ def load_script(name: str):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def quick_args(script, tmp_path: Path, env: str, name: str, **overrides):
+    """The script's Args with a tiny budget: 4 envs x 50 steps per iteration, a checkpoint each."""
+    base = dict(
+        env=env,
+        total_timesteps=800,
+        num_envs=4,
+        num_steps=50,
+        eval_interval=0,
+        eval_episodes=1,
+        progress_bar=False,
+        runs_dir=str(tmp_path),
+        run_name=name,
+        save_interval=1,
+    )
+    return script.Args(**{**base, **overrides})
+
+
+def read_csv(run_dir: Path, name: str = "progress.csv") -> list[dict]:
+    with open(run_dir / name) as f:
+        return list(csv.DictReader(f))
+
+
+def last(rows: list[dict], key: str) -> float:
+    """The last logged value of a metric."""
+    return float([r[key] for r in rows if r.get(key, "") != ""][-1])

@@ -1,13 +1,11 @@
 """Tests of algos/a2po_lora.py: the A2PO pieces on hand-made arrays, one agent == MAPPO, smoke runs, resume."""
 
-import csv
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from _scripts import load_script
+from _scripts import last, load_script, quick_args, read_csv
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
@@ -26,32 +24,6 @@ def one_marine():
     from envs.combat import combat_env
 
     return combat_env(allies={"marine": 1}, enemies={"marine": 1}, episode_limit=30)
-
-
-def quick_args(script, tmp_path: Path, env: str, name: str, **overrides):
-    """A tiny budget: 4 envs x 50 steps per iteration."""
-    base = dict(
-        env=env,
-        total_timesteps=800,
-        num_envs=4,
-        num_steps=50,
-        eval_interval=0,
-        eval_episodes=1,
-        progress_bar=False,
-        runs_dir=str(tmp_path),
-        run_name=name,
-        save_interval=1,
-    )
-    return script.Args(**{**base, **overrides})
-
-
-def read_csv(run_dir: Path, name: str = "progress.csv") -> list[dict]:
-    with open(run_dir / name) as f:
-        return list(csv.DictReader(f))
-
-
-def last(rows: list[dict], key: str) -> float:
-    return float([r[key] for r in rows if r.get(key, "") != ""][-1])
 
 
 # ---- The A2PO pieces on hand-made arrays ---------------------------------------------------------

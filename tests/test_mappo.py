@@ -1,6 +1,5 @@
 """Smoke, equivalence and bad-input tests of algos/mappo_lora.py (run in-process, a few thousand steps)."""
 
-import csv
 import subprocess
 import sys
 from dataclasses import replace
@@ -9,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _scripts import ROOT, load_script
+from _scripts import ROOT, last, load_script, read_csv
+from _scripts import quick_args as shared_quick_args
 
 from sb3_lorasa.common import ConfigError, load_checkpoint
 
@@ -19,29 +19,7 @@ MUJOCO, COMBAT = "halfcheetah2x3", "3m"
 
 
 def quick_args(tmp_path: Path, env: str, name: str, **overrides) -> "mappo.Args":
-    """A tiny budget: 4 envs x 50 steps per iteration."""
-    base = dict(
-        env=env,
-        total_timesteps=800,
-        num_envs=4,
-        num_steps=50,
-        eval_interval=0,
-        eval_episodes=1,
-        progress_bar=False,
-        runs_dir=str(tmp_path),
-        run_name=name,
-        save_interval=1,
-    )
-    return mappo.Args(**{**base, **overrides})
-
-
-def read_csv(run_dir: Path, name: str = "progress.csv") -> list[dict]:
-    with open(run_dir / name) as f:
-        return list(csv.DictReader(f))
-
-
-def last(rows: list[dict], key: str) -> float:
-    return float([r[key] for r in rows if r.get(key, "") != ""][-1])
+    return shared_quick_args(mappo, tmp_path, env, name, **overrides)
 
 
 @pytest.mark.parametrize("env", [MUJOCO, COMBAT])

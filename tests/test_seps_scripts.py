@@ -3,7 +3,7 @@
 from dataclasses import replace
 
 import pytest
-from _scripts import load_script
+from _scripts import load_script, quick_args
 
 from sb3_lorasa.common import ConfigError, EnvSpec, load_checkpoint, make_array_env
 from sb3_lorasa.lora import AgentLinear
@@ -11,28 +11,15 @@ from sb3_lorasa.lora import AgentLinear
 SCRIPTS = ["mappo_lora", "a2po_lora"]
 
 
-def quick_args(script, tmp_path, name, **overrides):
-    base = dict(
-        env="2s3z",
-        total_timesteps=800,
-        num_envs=4,
-        num_steps=50,
-        eval_interval=0,
-        eval_episodes=1,
-        progress_bar=False,
-        runs_dir=str(tmp_path),
-        run_name=name,
-        sharing="seps",
-        save_interval=1,
-    )
-    return script.Args(**{**base, **overrides})
+def seps_args(script, tmp_path, name, **overrides):
+    return quick_args(script, tmp_path, overrides.pop("env", "2s3z"), name, **{"sharing": "seps", **overrides})
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_seps_and_seps_lora_runs_keep_their_clusters(tmp_path, name):
     script = load_script(name)
     run_dir = script.main(
-        quick_args(script, tmp_path, "seps-lora", rank=4, switch_step=400, total_timesteps=600, seps_k=2)
+        seps_args(script, tmp_path, "seps-lora", rank=4, switch_step=400, total_timesteps=600, seps_k=2)
     )
     backbone, adapters, _ = load_checkpoint(run_dir)
     clusters = backbone["arch"]["clusters"]
@@ -41,7 +28,7 @@ def test_seps_and_seps_lora_runs_keep_their_clusters(tmp_path, name):
     assert backbone["actor"]["fc1.weight"].shape[0] == 2  # one network per cluster
     assert backbone["actor"]["fc1.group_of_agent"].tolist() == clusters
 
-    resumed = script.main(replace(quick_args(script, tmp_path, "ignored", total_timesteps=1000), resume=str(run_dir)))
+    resumed = script.main(replace(seps_args(script, tmp_path, "ignored", total_timesteps=1000), resume=str(run_dir)))
     after, _, _ = load_checkpoint(resumed)
     assert after["global_step"] == 1000 and after["arch"]["clusters"] == clusters
 
@@ -54,4 +41,4 @@ def test_seps_and_seps_lora_runs_keep_their_clusters(tmp_path, name):
 def test_seps_is_refused_on_two_agent_envs(tmp_path, name):
     script = load_script(name)
     with pytest.raises(ConfigError, match="SePS needs at least 3 agents"):
-        script.main(quick_args(script, tmp_path, "hc", env="halfcheetah2x3"))
+        script.main(seps_args(script, tmp_path, "hc", env="halfcheetah2x3"))
