@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
@@ -95,7 +95,8 @@ def bench(name: str, chunk: int, rounds: int) -> tuple[dict[str, float], dict[st
         for key, runner in envs.items():
             sps[key].append(runner.steps_per_s(chunk))
     raw = np.array(sps["raw"])
-    return {k: float(np.median(v)) for k, v in sps.items()}, {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
+    medians = {k: float(np.median(v)) for k, v in sps.items()}
+    return medians, {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
 
 
 def main() -> None:

@@ -11,12 +11,16 @@ for any single-agent env.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium
 import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
+
+_NO_INFO: dict = {}  # stands in for a missing agent info (never written to)
+_MISSING = object()
 
 
 def _flattener(space: spaces.Space) -> tuple[int, Callable[[Any], np.ndarray]]:
@@ -43,6 +47,7 @@ class ArrayEnv(gymnasium.Env):
         `battle_won` if any agent reported it.
     Illegal input (wrong shape, NaN/inf, a masked action) raises ValueError naming the agent. The env
     checkers step unmasked random actions, so they pass only where every action is legal.
+    Every reset() and step() returns fresh arrays, so callers (vec envs, replay buffers) may keep them.
     """
 
     def __init__(self, parallel_env: ParallelEnv):
@@ -59,6 +64,13 @@ class ArrayEnv(gymnasium.Env):
         self._obs_sizes = [size for size, _ in flat]
         self._flatten = [fn for _, fn in flat]
         self.obs_dim = max(self._obs_sizes)
+        # Per agent: (name, where its row goes in the obs array, whether it may be assigned as is,
+        # flattener). For Box spaces (np.ravel) a direct assignment that succeeds writes the same
+        # values as the flattened one would: anything that broadcasts to (size,) ravels to (size,) or (1,).
+        self._obs_fills = [
+            (agent, i if size == self.obs_dim else (i, slice(0, size)), fn is np.ravel, fn)
+            for i, (agent, (size, fn)) in enumerate(zip(self.agents, flat, strict=True))
+        ]
 
         act_spaces = [parallel_env.action_space(agent) for agent in self.agents]
         self.discrete = all(isinstance(s, spaces.Discrete) for s in act_spaces)
@@ -72,9 +84,13 @@ class ArrayEnv(gymnasium.Env):
             self._default_mask = (np.arange(self.n_actions) < self._n_actions[:, None]).astype(np.float32)
             self._dead_mask = np.zeros(self.n_actions, dtype=np.float32)  # a dead agent may only no-op
             self._dead_mask[0] = 1.0
+            self._dead_masks = np.tile(self._dead_mask, (self.n_agents, 1))
+            self._mask = self._mask_flat = np.zeros((0,), dtype=np.float32)  # set by every _observation()
         elif all(isinstance(s, spaces.Box) and len(s.shape) == 1 for s in act_spaces):
             self._act_dims = [s.shape[0] for s in act_spaces]
             self.act_dim = max(self._act_dims)
+            # Where each agent's action is in the action array (a row, or the first dims of one).
+            self._act_keys = [i if d == self.act_dim else (i, slice(0, d)) for i, d in enumerate(self._act_dims)]
             low = -np.ones((self.n_agents, self.act_dim), dtype=np.float32)
             high = np.ones((self.n_agents, self.act_dim), dtype=np.float32)
             for i, s in enumerate(act_spaces):
@@ -103,64 +119,98 @@ class ArrayEnv(gymnasium.Env):
             obs_spaces["action_mask"] = spaces.Box(0.0, 1.0, (self.n_agents, self.n_actions), np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
 
-        self._live: list[int] = []  # indices of the agents that act this step
-        self._alive = np.zeros(self.n_agents, dtype=np.float32)
+        self._set_live([])  # no agent acts before reset()
         self._episode_return, self._episode_length = 0.0, 0
+
+    def _set_live(self, live: list[int]) -> None:
+        """The agents that act from now on (indices), and what step() needs about them."""
+        agents = self.agents
+        self._live = live
+        self._live_agents = [agents[i] for i in live]
+        self._live_set = frozenset(self._live_agents)
+        self._live_obs_fills = [self._obs_fills[i] for i in live]
+        self._alive = np.zeros(self.n_agents, dtype=np.float32)
+        self._alive[live] = 1.0
+        if self.discrete:  # (index, name, offset of its row in the flat mask, its default mask row)
+            n = self.n_actions
+            self._live_masks = [(i, agents[i], i * n, self._default_mask[i]) for i in live]
+        else:
+            self._live_actions = [(agents[i], self._act_keys[i]) for i in live]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         obs, infos = self.env.reset(seed=seed, options=options)
-        self._live = [i for i, agent in enumerate(self.agents) if agent in obs]
-        self._alive = np.zeros(self.n_agents, dtype=np.float32)
-        self._alive[self._live] = 1.0
+        self._set_live([i for i, agent in enumerate(self.agents) if agent in obs])
         self._episode_return, self._episode_length = 0.0, 0
-        return self._observation(obs, infos, self._live), self._merge_infos(infos)
+        return self._observation(obs, infos, self._live_obs_fills), self._merge_infos(infos)
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
-        live = self._live
+        live, live_agents, obs_fills = self._live, self._live_agents, self._live_obs_fills
         obs, rewards, terminations, truncations, infos = self.env.step(self._agent_actions(action))
 
         reward = float(sum(rewards.values()) / len(rewards)) if rewards else 0.0
         any_truncated = any(truncations.values())
-        agents = self.agents
-        terminated = all(terminations.get(agents[i], False) for i in live) or (not self.env.agents and not any_truncated)
+        any_terminated = any(terminations.values())
+        # all live agents terminated (with no termination reported at all: only if none is live)
+        all_terminated = all([terminations.get(agent, False) for agent in live_agents]) if any_terminated else not live
+        terminated = all_terminated or (not self.env.agents and not any_truncated)
         truncated = any_truncated and not terminated
         # An agent keeps acting while it has an observation and did not terminate (truncation ends
         # the episode for everyone, but the final observation is still a live one).
-        still = [i for i in live if agents[i] in obs and not terminations.get(agents[i], False)]
-        if len(still) != len(live):
-            self._live = still
-            self._alive = np.zeros(self.n_agents, dtype=np.float32)
-            self._alive[still] = 1.0
+        if any_terminated or not obs.keys() >= self._live_set:
+            still = [
+                i for i, agent in zip(live, live_agents, strict=True)
+                if agent in obs and not terminations.get(agent, False)
+            ]
+            if len(still) != len(live):
+                self._set_live(still)
         self._episode_return += reward
         self._episode_length += 1
 
         info = self._merge_infos(infos)
         if terminated or truncated:
             info["episode"] = {"r": self._episode_return, "l": self._episode_length}
-        return self._observation(obs, infos, live), reward, terminated, truncated, info
+        return self._observation(obs, infos, obs_fills), reward, terminated, truncated, info
 
-    def _observation(self, obs: dict, infos: dict, live: list[int]) -> dict[str, np.ndarray]:
-        """Arrays for this step; `live` are the agents that acted, whose (final) obs are reported."""
+    def _observation(self, obs: dict, infos: dict, obs_fills: list[tuple]) -> dict[str, np.ndarray]:
+        """Fresh arrays for this step (callers may keep them); `obs_fills` are those of the agents
+        that acted, whose (final) obs are reported."""
         obs_array = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
-        for i in live:
-            agent = self.agents[i]
-            if agent in obs:
-                obs_array[i, : self._obs_sizes[i]] = self._flatten[i](obs[agent])
+        get = obs.get
+        for agent, key, direct, flatten in obs_fills:
+            x = get(agent, _MISSING)
+            if x is not _MISSING:
+                if direct:
+                    try:
+                        obs_array[key] = x
+                        continue
+                    except Exception:  # e.g. a (size, 1) array: flatten it as below
+                        pass
+                obs_array[key] = flatten(x)
         if self._has_state:
-            state = np.asarray(self.env.state(), dtype=np.float32).reshape(-1)
+            state = np.asarray(self.env.state(), dtype=np.float32)
+            if state.ndim != 1:
+                state = state.reshape(-1)
         else:
             state = obs_array.reshape(-1)
         out = {"obs": obs_array, "state": state, "alive": self._alive.copy()}
         if self.discrete:
-            mask = np.where(self._alive[:, None] > 0, self._default_mask, self._dead_mask)
-            for i in self._live:
-                agent_mask = infos.get(self.agents[i], {}).get("action_mask")
-                if agent_mask is not None:
+            # Dead agents: only the no-op; live ones: their mask from the infos (zero-padded), else
+            # every action of their own.
+            mask = self._dead_masks.copy()
+            n_actions = self.n_actions
+            for i, agent, _, default in self._live_masks:
+                agent_mask = infos.get(agent, _NO_INFO).get("action_mask")
+                if agent_mask is None:
+                    mask[i] = default
+                elif len(agent_mask) == n_actions:  # the whole row: same as zeroing it, then filling
+                    mask[i] = agent_mask
+                else:
                     mask[i] = 0.0
                     mask[i, : len(agent_mask)] = agent_mask
             out["action_mask"] = mask
             self._mask = mask
+            self._mask_flat = mask.reshape(-1)  # a view: validation sees the array the caller got
         return out
 
     def _agent_actions(self, action: np.ndarray) -> dict[str, Any]:
@@ -169,7 +219,10 @@ class ArrayEnv(gymnasium.Env):
         if self.discrete:
             if action.shape != (self.n_agents,):
                 raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents},): one int per agent")
-            actions = {}
+            actions = self._legal_actions(action)
+            if actions is not None:
+                return actions
+            actions = {}  # something is wrong (or an unusual dtype): check agent by agent
             for i in self._live:
                 agent, a = self.agents[i], action[i]
                 if not np.isfinite(a) or a != int(a):
@@ -181,11 +234,31 @@ class ArrayEnv(gymnasium.Env):
             return actions
         if action.shape != (self.n_agents, self.act_dim):
             raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents}, {self.act_dim})")
-        actions = {self.agents[i]: action[i, : self._act_dims[i]] for i in self._live}
+        actions = {agent: action[key] for agent, key in self._live_actions}
         if not np.isfinite(action).all():  # NaN in padding or in dead agents' rows is fine
             for agent, a in actions.items():
                 if not np.isfinite(a).all():
                     raise ValueError(f"{agent}: action contains NaN or inf: {a}")
+        return actions
+
+    def _legal_actions(self, action: np.ndarray) -> dict[str, int] | None:
+        """The live agents' actions as ints when every one is legal, else None (the caller then
+        finds the first bad one). Only int and float arrays; plain Python, no per-agent numpy calls."""
+        kind = action.dtype.kind
+        if kind not in "iuf":
+            return None
+        values = action.tolist()
+        mask_at = self._mask_flat.item
+        n_actions = self.n_actions
+        actions = {}
+        for i, agent, offset, _ in self._live_masks:
+            a = values[i]
+            if not 0 <= a < n_actions:  # (range first: NaN and inf fail it, so int() is safe)
+                return None
+            a_int = int(a)
+            if a_int != a or mask_at(offset + a_int) == 0:
+                return None
+            actions[agent] = a_int
         return actions
 
     def _merge_infos(self, infos: dict) -> dict[str, Any]:

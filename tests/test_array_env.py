@@ -286,3 +286,64 @@ def test_combat_env_runs_with_masks():
         if terminated or truncated:
             assert "episode" in info and "battle_won" in info
             obs, _ = env.reset()
+
+
+class OddTinyEnv(TinyEnv):
+    """Legal but unusual entries: a's obs as a (2, 1) array, b's as a list; a's mask shorter than
+    4, b without a mask, c's mask as a list."""
+
+    def _obs(self):
+        obs = super()._obs()
+        if "a" in obs:
+            obs["a"] = obs["a"].reshape(2, 1)
+        if "b" in obs:
+            obs["b"] = obs["b"].tolist()
+        return obs
+
+    def _infos(self):
+        infos = {a: {"t": self.t} for a in self.agents}
+        infos.get("a", {})["action_mask"] = np.array([1, 1], dtype=np.int8)
+        infos.get("c", {})["action_mask"] = [0, 1, 1]
+        return infos
+
+
+def test_odd_observations_and_masks():
+    tiny = OddTinyEnv()
+    env = ArrayEnv(tiny)
+    obs, _ = env.reset(seed=0)
+    tiny_obs = OddTinyEnv().reset(seed=0)[0]  # the same draws
+    np.testing.assert_array_equal(obs["obs"][0], [*np.ravel(tiny_obs["a"]), 0, 0])
+    np.testing.assert_array_equal(obs["obs"][1], np.array([*tiny_obs["b"], 0], dtype=np.float32))
+    np.testing.assert_array_equal(obs["obs"][2], np.ravel(tiny_obs["c"]))
+    np.testing.assert_array_equal(obs["action_mask"], [[1, 1, 0, 0], [1, 1, 1, 1], [0, 1, 1, 0]])
+    assert obs["obs"].dtype == obs["action_mask"].dtype == np.float32
+    with pytest.raises(ValueError, match="a: action 2 is not allowed"):
+        env.step(np.array([2, 3, 1]))
+    obs, *_ = env.step(np.array([1, 3, 2]))
+    assert tiny.received[-1] == {"a": 1, "b": 3, "c": 2}
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.int32, np.uint8, np.float32, np.float64, bool, "list"])
+def test_discrete_actions_of_any_number_type_are_passed_as_ints(dtype):
+    tiny = TinyEnv(masked=False)
+    env = ArrayEnv(tiny)
+    env.reset(seed=0)
+    action = [1, 1, 0] if dtype is bool else [1, 3, 2]
+    env.step(action if dtype == "list" else np.array(action, dtype=dtype))
+    sent = tiny.received[-1]
+    assert sent == dict(zip("abc", action, strict=True)) and all(type(a) is int for a in sent.values())
+
+
+def test_returned_arrays_are_fresh_each_step():
+    env = ArrayEnv(TinyEnv(limit=10))
+    held = [env.reset(seed=0)[0]]
+    for _ in range(5):
+        held.append(env.step(np.array([1, 1, 1]))[0])
+    snapshot = [{k: v.copy() for k, v in obs.items()} for obs in held]
+    held[-1]["action_mask"][:] = 0  # a caller's edit changes none of the earlier arrays
+    for before, after in zip(held[:-1], held[1:], strict=True):
+        for key in before:
+            assert not np.shares_memory(before[key], after[key]), key
+    for obs, copy in zip(held[:-1], snapshot[:-1], strict=True):
+        for key in obs:
+            np.testing.assert_array_equal(obs[key], copy[key])
