@@ -16,7 +16,9 @@ Prints four tables:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import statistics
 import sys
 import tempfile
@@ -37,16 +39,29 @@ mappo = load_script("mappo_lora")
 
 
 def run_script(module, env: str, steps: int, runs_dir: str, name: str, **flags) -> list[dict]:
-    args = module.Args(env=env, total_timesteps=steps, eval_interval=0, eval_episodes=1, progress_bar=False,
-                       runs_dir=runs_dir, run_name=name, save_interval=10**9, **flags)
-    module.main(args)
+    args = module.Args(
+        env=env,
+        total_timesteps=steps,
+        eval_interval=0,
+        eval_episodes=1,
+        progress_bar=False,
+        runs_dir=runs_dir,
+        run_name=name,
+        save_interval=10**9,
+        **flags,
+    )
+    with contextlib.redirect_stdout(io.StringIO()):  # the script's per-iteration tables
+        module.main(args)
     with open(Path(runs_dir) / name / "progress.csv") as f:
         return list(csv.DictReader(f))
 
 
 def column(rows: list[dict], key: str, phase: int | None = None) -> list[float]:
-    return [float(r[key]) for r in rows[1:]  # the first iteration pays for warm-up
-            if r.get(key) and (phase is None or int(float(r["phase"])) == phase)]
+    return [
+        float(r[key])
+        for r in rows[1:]  # the first iteration pays for warm-up
+        if r.get(key) and (phase is None or int(float(r["phase"])) == phase)
+    ]
 
 
 def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
@@ -83,8 +98,14 @@ def inference_ms(actor: RecurrentActor, num_envs: int, repeats: int) -> float:
 def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tuple[int, int]]:
     """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor."""
     sizes = {}
-    for method, sharing, lora in [("PS", "ps", False), ("NPS", "nps", False), ("MTL", "mtl", False),
-                                  ("SePS", "seps", False), ("PS+LoRA", "ps", True), ("SePS+LoRA", "seps", True)]:
+    for method, sharing, lora in [
+        ("PS", "ps", False),
+        ("NPS", "nps", False),
+        ("MTL", "mtl", False),
+        ("SePS", "seps", False),
+        ("PS+LoRA", "ps", True),
+        ("SePS+LoRA", "seps", True),
+    ]:
         actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, 64, sharing, clusters)
         if lora:
             add_lora(actor, rank)
@@ -114,8 +135,12 @@ def main() -> None:
             random_sps = random_stepping_sps(env, 8, steps)
             speed_rows.append((env, train_sps, random_sps))
             ps_update = statistics.median(column(ps, "time/update_s"))
-            row = [env, ps_update, statistics.median(column(lora, "time/update_s", phase=2)) / ps_update,
-                   statistics.median(column(nps, "time/update_s")) / ps_update]
+            row = [
+                env,
+                ps_update,
+                statistics.median(column(lora, "time/update_s", phase=2)) / ps_update,
+                statistics.median(column(nps, "time/update_s")) / ps_update,
+            ]
             if a2po is not None:
                 a2po_rows = run_script(a2po, env, steps, runs_dir, f"{env}-a2po")
                 row.append(statistics.median(column(a2po_rows, "time/update_s")) / ps_update)
@@ -155,8 +180,11 @@ def main() -> None:
     for n_agents in (2, 4, 8, 16, 32):
         spec = EnvSpec(n_agents, 64, 128, True, 16)  # a synthetic SMAC-sized agent
         sizes = actor_sizes(spec, 8, [i % 2 for i in range(n_agents)])
-        print(f"| {n_agents} agents, obs 64, 16 actions | "
-              + " | ".join(f"{t:,} / {tr:,}" for t, tr in sizes.values()) + " |")
+        print(
+            f"| {n_agents} agents, obs 64, 16 actions | "
+            + " | ".join(f"{t:,} / {tr:,}" for t, tr in sizes.values())
+            + " |"
+        )
 
 
 if __name__ == "__main__":
