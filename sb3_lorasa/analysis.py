@@ -23,7 +23,7 @@ import torch
 from scipy.stats import wasserstein_distance
 
 import envs
-from sb3_lorasa.common import EnvSpec, action_distribution, load_checkpoint, make_array_env, to_env_actions
+from sb3_lorasa.common import EnvSpec, load_checkpoint, make_array_env, policy_step
 from sb3_lorasa.lora import AgentLinear, agent_layers, load_lora_state_dict, merge_lora
 from sb3_lorasa.networks import RecurrentActor
 
@@ -239,12 +239,7 @@ def collect_actions(
             start = torch.ones(1, 1, device=device)
             done = False
             while not done and (max_steps is None or steps < max_steps):
-                x = torch.as_tensor(obs["obs"], device=device)[None, None]
-                out, log_std, hidden = policy(x, hidden, start)
-                masks = torch.as_tensor(obs["action_mask"], device=device) if spec.discrete else None
-                action = action_distribution(out, log_std, masks).get_actions(deterministic=deterministic)
-                action = action.reshape(spec.n_agents) if spec.discrete else action.reshape(spec.n_agents, -1)
-                env_action = to_env_actions(action, spec)
+                env_action, hidden = policy_step(policy, obs, hidden, start, spec, deterministic)
                 alive = np.asarray(obs.get("alive", np.ones(spec.n_agents)))
                 for i in range(spec.n_agents):
                     if alive[i] > 0:

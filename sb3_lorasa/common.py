@@ -270,6 +270,19 @@ class GracefulInterrupt:
 # Evaluation with adapters merged into per-agent weights (paper Algorithm 3)
 # ----------------------------------------------------------------------------------------------
 @torch.no_grad()
+def policy_step(
+    policy: RecurrentActor, obs: dict, hidden: torch.Tensor, start: torch.Tensor, spec: EnvSpec, deterministic: bool
+) -> tuple[np.ndarray, torch.Tensor]:
+    """One step of a single (non-vectorised) `ArrayEnv`: `(env action, next hidden state)`."""
+    x = torch.as_tensor(obs["obs"], device=hidden.device)[None, None]
+    out, log_std, hidden = policy(x, hidden, start)
+    masks = torch.as_tensor(obs["action_mask"], device=hidden.device) if spec.discrete else None
+    action = action_distribution(out, log_std, masks).get_actions(deterministic=deterministic)
+    action = action.reshape(spec.n_agents) if spec.discrete else action.reshape(spec.n_agents, -1)
+    return to_env_actions(action, spec), hidden
+
+
+@torch.no_grad()
 def evaluate(
     actor: RecurrentActor,
     env: envs.ArrayEnv,
@@ -294,12 +307,8 @@ def evaluate(
         while not done:
             if frames is not None:
                 frames.append(env.render())
-            x = torch.as_tensor(obs["obs"], device=device)[None, None]
-            out, log_std, hidden = policy(x, hidden, start)
-            masks = torch.as_tensor(obs["action_mask"], device=device) if spec.discrete else None
-            action = action_distribution(out, log_std, masks).get_actions(deterministic=True)
-            action = action.reshape(spec.n_agents, -1) if not spec.discrete else action.reshape(spec.n_agents)
-            obs, _, terminated, truncated, info = env.step(to_env_actions(action, spec))
+            action, hidden = policy_step(policy, obs, hidden, start, spec, deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
             start = torch.zeros(1, 1, device=device)
         returns.append(info["episode"]["r"])
