@@ -25,6 +25,7 @@ from numba import njit
     COOLDOWN,  # seconds between attacks
     SPEED,  # distance per second
     RANGE,  # weapon (or heal) range, edge to edge
+    SCAN_RANGE,  # SC2's target acquisition range, edge to edge: max(5, RANGE + 0.5)
     MASK_RANGE,  # SMAC's "shooting range" used for action masks (centre to centre)
     RADIUS,
     AIR,
@@ -44,12 +45,12 @@ from numba import njit
     COOLDOWN_LEFT,
     SINCE_HIT,  # seconds since the unit last took damage (shields regenerate after a delay)
     ORDER,
-    TARGET,  # unit row of the attack / heal target, -1 if none
+    TARGET,  # unit row of the attack / heal target, -1 if none (and while moving)
     GOAL_X,
     GOAL_Y,
     ALIVE,
     N_COLUMNS,
-) = range(33)
+) = range(34)
 
 # Orders. Agents give STOP, MOVE, ATTACK or HEAL every step; the built-in AI keeps ATTACK_MOVE.
 STOP, MOVE, ATTACK, HEAL, ATTACK_MOVE = range(5)
@@ -175,21 +176,32 @@ def _splash(units: np.ndarray, attacker: int, target: int) -> None:
 
 @njit(cache=True)
 def _fire(units: np.ndarray, u: int, t: int) -> None:
+    """The hits of one attack of u on t (and their splash); hits on a unit already dead are lost."""
     for _ in range(int(units[u, HITS])):
         if units[t, ALIVE] > 0.0:
             _damage(units, u, t)
         if units[u, SPLASH] > 0.0:
             _splash(units, u, t)
-    units[u, COOLDOWN_LEFT] = units[u, COOLDOWN]
 
 
 @njit(cache=True)
-def _attack_or_approach(units: np.ndarray, u: int, t: int, dt: float) -> None:
-    if _in_weapon_range(units, u, t):
-        if units[u, COOLDOWN_LEFT] <= 0.0:
-            _fire(units, u, t)
-    else:
+def _engage(units: np.ndarray, u: int, t: int, dt: float, shots: np.ndarray, n_shots: int) -> int:
+    """Walk toward t until it is in weapon range; shoot when it is in range and the weapon is ready,
+    in the tick the unit arrives too. A shot is only recorded here (it lands at the end of the
+    tick, see `simulate`). Returns the new number of recorded shots."""
+    if not _in_weapon_range(units, u, t):
         _approach(units, u, t, dt)
+    if units[u, COOLDOWN_LEFT] <= 0.0 and _in_weapon_range(units, u, t):
+        return _record_shot(units, u, t, shots, n_shots)
+    return n_shots
+
+
+@njit(cache=True, inline="always")
+def _record_shot(units: np.ndarray, u: int, t: int, shots: np.ndarray, n_shots: int) -> int:
+    units[u, COOLDOWN_LEFT] = units[u, COOLDOWN]
+    shots[n_shots, 0] = u
+    shots[n_shots, 1] = t
+    return n_shots + 1
 
 
 @njit(cache=True)
@@ -204,19 +216,39 @@ def _heal_or_approach(units: np.ndarray, u: int, t: int, dt: float) -> None:
 
 
 @njit(cache=True)
-def _nearest_target(units: np.ndarray, u: int, max_dist: float, weapon_range_only: bool) -> int:
+def _nearest_in_weapon_range(units: np.ndarray, u: int) -> int:
+    best, best_dist = -1, np.inf
+    for v in range(units.shape[0]):
+        if _can_target(units, u, v) and _in_weapon_range(units, u, v):
+            d = _distance(units, u, v)
+            if d < best_dist:
+                best, best_dist = v, d
+    return best
+
+
+@njit(cache=True, inline="always")
+def _is_attacking(units: np.ndarray, v: int, u: int) -> bool:
+    """Is unit v attacking unit u: targeting it (attack, attack-move or idle auto-attack; moving
+    units and healers have no enemy target) with u inside v's weapon range?"""
+    return int(units[v, TARGET]) == u and units[v, HEALER] == 0.0 and _in_weapon_range(units, v, u)
+
+
+@njit(cache=True)
+def _acquire(units: np.ndarray, u: int) -> int:
+    """SC2's target acquisition for an attack-moving unit: the closest enemy that is attacking u
+    (retaliation, at any distance), else the closest one within u's scan range (edge to edge);
+    -1 if neither exists."""
+    attacker, attacker_dist = -1, np.inf
     best, best_dist = -1, np.inf
     for v in range(units.shape[0]):
         if not _can_target(units, u, v):
             continue
         d = _distance(units, u, v)
-        if weapon_range_only:
-            ok = _in_weapon_range(units, u, v)
-        else:
-            ok = d <= max_dist
-        if ok and d < best_dist:
+        if d < attacker_dist and _is_attacking(units, v, u):
+            attacker, attacker_dist = v, d
+        elif d < best_dist and d - units[u, RADIUS] - units[v, RADIUS] <= units[u, SCAN_RANGE]:
             best, best_dist = v, d
-    return best
+    return attacker if attacker >= 0 else best
 
 
 @njit(cache=True)
@@ -262,45 +294,45 @@ def _act_healer(units: np.ndarray, u: int, dt: float) -> None:
 
 
 @njit(cache=True)
-def _act(units: np.ndarray, u: int, dt: float) -> None:
-    """One tick of unit u carrying out its order."""
+def _act(units: np.ndarray, u: int, dt: float, shots: np.ndarray, n_shots: int) -> int:
+    """One tick of unit u carrying out its order; shots go to `shots` (see `_engage`).
+    Returns the new number of recorded shots."""
     order = units[u, ORDER]
     if order == MOVE:
         _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
         if _norm(units[u, GOAL_X] - units[u, X], units[u, GOAL_Y] - units[u, Y]) < ARRIVED:
             units[u, ORDER] = STOP  # arrived: idle, so it auto-attacks from the next tick on
-        return
+        return n_shots
     if units[u, HEALER] > 0.0:
         _act_healer(units, u, dt)
-        return
+        return n_shots
     if order == ATTACK:
         t = int(units[u, TARGET])
         if units[t, ALIVE] > 0.0:
-            _attack_or_approach(units, u, t, dt)
-            return
+            return _engage(units, u, t, dt, shots, n_shots)
         units[u, ORDER] = STOP  # target died: idle and auto-attack, as after a stop
+        units[u, TARGET] = -1.0
     elif order == ATTACK_MOVE:
-        # Keep the acquired target while it is alive and in sight (as SC2 units do), else pick
-        # the nearest one in sight; this also saves a search over all units every tick.
+        # SC2's per-unit targeting: keep the target while it lives and stays in weapon range,
+        # otherwise acquire again (attackers first, then the closest within scan range; this may
+        # pick the same unit, so a unit chases a target that is still the best choice).
         t = int(units[u, TARGET])
-        if t < 0 or not _can_target(units, u, t) or _distance(units, u, t) > SIGHT_RANGE:
-            t = _nearest_target(units, u, SIGHT_RANGE, False)
+        if t < 0 or not _can_target(units, u, t) or not _in_weapon_range(units, u, t):
+            t = _acquire(units, u)
             units[u, TARGET] = t
         if t >= 0:
-            _attack_or_approach(units, u, t, dt)
-        else:
-            _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
-        return
+            return _engage(units, u, t, dt, shots, n_shots)
+        _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
+        return n_shots
     # STOP: hold position and, when the weapon is ready, shoot the acquired target if it is still
     # in range, else the nearest enemy in range.
-    if units[u, COOLDOWN_LEFT] > 0.0:
-        return
     t = int(units[u, TARGET])
     if t < 0 or not _can_target(units, u, t) or not _in_weapon_range(units, u, t):
-        t = _nearest_target(units, u, 0.0, True)
+        t = _nearest_in_weapon_range(units, u)
         units[u, TARGET] = t
-    if t >= 0:
-        _fire(units, u, t)
+    if t >= 0 and units[u, COOLDOWN_LEFT] <= 0.0:
+        return _record_shot(units, u, t, shots, n_shots)
+    return n_shots
 
 
 @njit(cache=True)
@@ -388,6 +420,7 @@ def give_orders(
             units[i, TARGET] = -1.0
         elif a < N_ACTIONS_NO_ATTACK:
             units[i, ORDER] = MOVE
+            units[i, TARGET] = -1.0
             units[i, GOAL_X] = min(max(units[i, X] + MOVE_AMOUNT * MOVE_DX[a - 2], 0.0), width)
             units[i, GOAL_Y] = min(max(units[i, Y] + MOVE_AMOUNT * MOVE_DY[a - 2], 0.0), height)
         elif units[i, HEALER] > 0.0:
@@ -407,14 +440,20 @@ def simulate(units: np.ndarray, n_allies: int, n_ticks: int, dt: float, width: f
     for e in range(n - n_allies):
         before[e] = units[n_allies + e, HP] + units[n_allies + e, SHIELD]
     was_alive = units[n_allies:, ALIVE].copy()
+    shots = np.empty((n, 2), np.int64)
     for tick in range(n_ticks):
-        # Units act one after the other; alternate which team goes first so neither is favoured.
+        # Units decide and move one after the other, and the team that goes first alternates;
+        # their shots land together at the end of the tick, so a unit killed in this tick still
+        # fires and neither team gets the first volley from the order of acting.
         start = 0 if tick % 2 == 0 else n_allies
+        n_shots = 0
         for k in range(n):
             u = (start + k) % n
             if units[u, ALIVE] > 0.0:
                 _regenerate(units, u, dt)
-                _act(units, u, dt)
+                n_shots = _act(units, u, dt, shots, n_shots)
+        for k in range(n_shots):
+            _fire(units, shots[k, 0], shots[k, 1])
         _separate(units, width, height)
         if outcome(units, n_allies) != RUNNING:
             break

@@ -113,6 +113,8 @@ FORMATION_ROWS = 5
 UNIT_JITTER = 0.5  # start positions: uniform per-unit jitter in [-0.5, 0.5] on x and y ...
 ARMY_JITTER = 1.0  # ... plus a jitter of the whole army's y in [-1, 1]
 GAME_SECONDS_PER_STEP = 8 / 22.4  # SMAC: 8 game loops per agent step, 22.4 loops per second
+SCAN_RANGE_MIN = 5.0  # SC2's target acquisition range: max(5, weapon range + 0.5), edge to edge
+SCAN_RANGE_EXTRA = 0.5
 REWARD_DEATH = 10.0
 REWARD_WIN = 200.0
 MAX_EPISODE_RETURN = 20.0
@@ -223,6 +225,7 @@ class CombatEnv(ParallelEnv):
         self._units = np.zeros((self.n_allies + self.n_enemies, K.N_COLUMNS))
         self._last_actions = np.zeros((self.n_allies, self.n_actions), np.float32)
         self._masks = np.zeros((self.n_allies, self.n_actions), np.int8)
+        self._raw_orders: dict[int, int] = {}  # agent index -> attack (heal) action, see attack_unit
         enemy_value = sum(UNIT_TYPES[t].hp + UNIT_TYPES[t].shield + REWARD_DEATH for t in enemies)
         self._reward_scale = MAX_EPISODE_RETURN / (enemy_value + REWARD_WIN)
         self._dt = GAME_SECONDS_PER_STEP / self.ticks_per_step
@@ -268,6 +271,7 @@ class CombatEnv(ParallelEnv):
         enemies[:, K.GOAL_X] = ally_xy[:, 0].mean()
         enemies[:, K.GOAL_Y] = ally_xy[:, 1].mean()
         self._last_actions[:] = 0.0
+        self._raw_orders.clear()
         self._steps = 0
         self._return = 0.0
         self._set_live(list(range(self.n_allies)))
@@ -280,6 +284,7 @@ class CombatEnv(ParallelEnv):
         if not self.agents:
             raise ValueError("step() called with no live agents: the episode is over, call reset()")
         acts = self._parse_actions(actions)
+        self._raw_orders.clear()
         reward, result = K.advance(
             self._units, acts, self.ticks_per_step, self._dt, ARENA_SIZE, ARENA_SIZE, self._last_actions
         )
@@ -335,6 +340,37 @@ class CombatEnv(ParallelEnv):
         """Legal actions of all agents, dead ones included (only no-op), int8 (n_allies, n_actions)."""
         return self._masks.copy()
 
+    def attack_unit(self, agent: str, target: int) -> int:
+        """Privileged, for scripted teams only: SC2's raw "attack unit" order, which SMAC's
+        heuristic gives. Returns the action 6 + target and makes it legal for `agent` in the next
+        `step()` even if the target is out of range: the unit then walks toward the target and
+        fires the moment it is in weapon range, within that step's game ticks (a medivac's
+        target is ally `target`, which it flies to and heals). Our action set, like SMAC's for
+        learners, only attacks targets already in range, so a team limited to it gives away the
+        first volley to an enemy that walks in and shoots.
+
+        Learners never see this: the action masks in infos, `action_masks()`, the spaces and the
+        observations are unchanged, and `ArrayEnv` and the training scripts never call it. The
+        permission lasts for the next `step()` only, and `reset()` drops it. The order is recorded
+        as action 6 + target in the state's last actions, as SMAC records its heuristic's."""
+        i = self._index.get(agent, -1)
+        if agent not in self.agents:
+            raise ValueError(f"attack_unit: {agent!r} is not a live agent")
+        units, n = self._units, self.n_allies
+        if units[i, K.HEALER] > 0:
+            ok = 0 <= target < n and target != i and units[target, K.ALIVE] > 0 and units[target, K.HEALER] == 0
+            what = "a live ally it can heal"
+        else:
+            ok = 0 <= target < self.n_enemies and units[n + target, K.ALIVE] > 0 and (
+                units[n + target, K.AIR] == 0 or units[i, K.HITS_AIR] > 0
+            )
+            what = "a live enemy it can hit"
+        if not ok:
+            raise ValueError(f"attack_unit: target {target!r} of {agent!r} is not {what}")
+        action = K.N_ACTIONS_NO_ATTACK + int(target)
+        self._raw_orders[i] = action
+        return action
+
     def close(self) -> None:
         pass
 
@@ -363,9 +399,14 @@ class CombatEnv(ParallelEnv):
             acts = np.array([actions.get(agent, 0) for agent in self.possible_agents], dtype=np.int64)
         except (TypeError, ValueError):
             raise ValueError(f"actions must be integers, got {actions!r}") from None
-        bad = K.first_illegal(acts, self._masks)
+        masks = self._masks
+        if self._raw_orders:  # scripted teams only (attack_unit): those orders ignore the range
+            masks = masks.copy()
+            for i, action in self._raw_orders.items():
+                masks[i, action] = 1
+        bad = K.first_illegal(acts, masks)
         if bad >= 0 and self._replace_illegal:  # off the hot path: only when some action is illegal
-            bad = self._replace_masked(acts, actions)
+            bad = self._replace_masked(acts, actions, masks)
         if bad >= 0:
             agent, action = self.possible_agents[bad], acts[bad]
             if agent in self.agents and agent not in actions:
@@ -375,15 +416,15 @@ class CombatEnv(ParallelEnv):
             elif action == 0:
                 reason = "no-op is only legal for dead agents"
             else:
-                reason = f"unavailable (legal: {np.flatnonzero(self._masks[bad]).tolist()})"
+                reason = f"unavailable (legal: {np.flatnonzero(masks[bad]).tolist()})"
             raise ValueError(f"action {action} for agent {agent!r}: {reason}")
         return acts
 
-    def _replace_masked(self, acts: np.ndarray, actions: dict[str, int]) -> int:
+    def _replace_masked(self, acts: np.ndarray, actions: dict[str, int], masks: np.ndarray) -> int:
         """illegal_action="noop": in place, a masked-out action becomes stop (live agent) or no-op
         (dead agent). Returns the first agent whose input is wrong beyond the masks (out of range,
         or a live agent without an action; acts is then half done), -1 if none."""
-        masks, n_actions = self._masks, self.n_actions
+        n_actions = self.n_actions
         for i, agent in enumerate(self.possible_agents):
             action = acts[i]
             if not 0 <= action < n_actions or (masks[i, 0] == 0 and agent not in actions):
@@ -413,6 +454,7 @@ class CombatEnv(ParallelEnv):
             row[K.DAMAGE], row[K.HITS], row[K.COOLDOWN] = t.damage, t.hits, t.cooldown
             row[K.BONUS], row[K.BONUS_VS] = t.bonus, t.bonus_vs
             row[K.SPEED], row[K.RANGE], row[K.MASK_RANGE], row[K.RADIUS] = t.speed, t.range, t.mask_range, t.radius
+            row[K.SCAN_RANGE] = max(SCAN_RANGE_MIN, t.range + SCAN_RANGE_EXTRA)
             row[K.AIR], row[K.HEALER], row[K.HITS_AIR], row[K.SPLASH] = t.air, t.healer, t.hits_air, t.splash
             row[K.ARMOURED], row[K.LIGHT] = t.armoured, t.light
             row[K.TEAM] = u >= self.n_allies
@@ -506,44 +548,85 @@ def random_policy(rng: np.random.Generator) -> Callable[[dict, dict], dict]:
     return act
 
 
-def focus_fire_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
-    """Scripted team: everyone attacks the live enemy nearest to the team's centre (if in range,
-    else its weakest enemy in range, else walks toward it); medivacs heal the most damaged ally in
-    range. Reads unit positions from the env (a privileged script, not a learner)."""
+def _can_hit(units: np.ndarray, i: int, v: int) -> bool:
+    """Can unit i attack unit v (alive; air only for anti-air weapons: a marauder skips medivacs)?"""
+    return units[v, K.ALIVE] > 0 and (units[v, K.AIR] == 0 or units[i, K.HITS_AIR] > 0)
+
+
+def _nearest(units: np.ndarray, i: int, rows: np.ndarray) -> int:
+    """The row of `rows` nearest to unit i, -1 if rows is empty."""
+    if not len(rows):
+        return -1
+    gaps = units[rows][:, [K.X, K.Y]] - units[i, [K.X, K.Y]]
+    return int(rows[np.argmin(np.einsum("ij,ij->i", gaps, gaps))])
+
+
+def heuristic_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
+    """SMAC's scripted team (`heuristic_ai=True` in oxwhirl/smac): each agent attacks the live
+    enemy nearest to itself over the whole map and keeps it until it dies (a unit that cannot hit
+    air, such as a marauder, skips the medivac); a medivac heals the nearest damaged ally until it
+    is full or dead, and otherwise waits. Targets out of range are attacked with SMAC's raw
+    attack-unit order (`CombatEnv.attack_unit`), so the unit walks in and fires at once. Reads the
+    unit table (a privileged script, not a learner); targets are forgotten at each episode start."""
+    targets: dict[str, int] = {}  # agent -> unit row of its target
 
     def act(obs: dict, infos: dict) -> dict:
-        units = env._units
-        n = env.n_allies
-        alive = units[:n, K.ALIVE] > 0
-        enemies = np.flatnonzero(units[n:, K.ALIVE] > 0)
-        centre = units[:n][alive][:, [K.X, K.Y]].mean(axis=0)
-        enemy_xy = units[n + enemies][:, [K.X, K.Y]]
-        focus = enemies[np.argmin(np.linalg.norm(enemy_xy - centre, axis=1))] if len(enemies) else -1
+        if env._steps == 0:
+            targets.clear()
+        units, n = env._units, env.n_allies
         actions = {}
         for agent in obs:
+            if infos[agent]["action_mask"][0]:  # dead this step
+                continue
             i = env._index[agent]
-            mask = infos[agent]["action_mask"]
-            if mask[0]:  # dead this step
-                continue
-            legal = np.flatnonzero(mask[K.N_ACTIONS_NO_ATTACK:])
+            t = targets.get(agent, -1)
             if units[i, K.HEALER] > 0:
-                if len(legal):
-                    frac = units[legal, K.HP] / units[legal, K.HP_MAX]
-                    actions[agent] = K.N_ACTIONS_NO_ATTACK + int(legal[np.argmin(frac)])
-                else:
-                    actions[agent] = 1
-                continue
-            if focus >= 0 and mask[K.N_ACTIONS_NO_ATTACK + focus]:
-                actions[agent] = K.N_ACTIONS_NO_ATTACK + int(focus)
-            elif len(legal):
-                health = units[n + legal, K.HP] + units[n + legal, K.SHIELD]
-                actions[agent] = K.N_ACTIONS_NO_ATTACK + int(legal[np.argmin(health)])
-            elif focus >= 0:
-                dx, dy = units[n + focus, K.X] - units[i, K.X], units[n + focus, K.Y] - units[i, K.Y]
-                move = (4 if dx > 0 else 5) if abs(dx) >= abs(dy) else (2 if dy > 0 else 3)
-                actions[agent] = move if mask[move] else 1
+                if t < 0 or units[t, K.ALIVE] == 0 or units[t, K.HP] >= units[t, K.HP_MAX]:
+                    hurt = (units[:n, K.ALIVE] > 0) & (units[:n, K.HEALER] == 0) & (units[:n, K.HP] < units[:n, K.HP_MAX])
+                    t = _nearest(units, i, np.flatnonzero(hurt))
+                action = env.attack_unit(agent, t) if t >= 0 else _STOP
             else:
-                actions[agent] = 1
+                if t < 0 or units[t, K.ALIVE] == 0:
+                    t = _nearest(units, i, np.array([v for v in range(n, len(units)) if _can_hit(units, i, v)], int))
+                action = env.attack_unit(agent, t - n) if t >= 0 else _STOP
+            targets[agent] = t
+            actions[agent] = action
+        return actions
+
+    return act
+
+
+def focus_fire_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
+    """Scripted team that focuses its fire: everyone attacks the same enemy, the live one nearest
+    to the team's centre, kept until it dies (units that cannot hit it attack the enemy nearest to
+    themselves); a medivac heals the most damaged ally. Uses the raw attack-unit order
+    (`CombatEnv.attack_unit`) like `heuristic_policy`. Reads the unit table (a privileged script)."""
+    focus = [-1]  # unit row of the focus target
+
+    def act(obs: dict, infos: dict) -> dict:
+        units, n = env._units, env.n_allies
+        if env._steps == 0 or (focus[0] >= 0 and units[focus[0], K.ALIVE] == 0):
+            focus[0] = -1
+        allies = units[:n]
+        centre = allies[allies[:, K.ALIVE] > 0][:, [K.X, K.Y]].mean(axis=0)
+        enemies = n + np.flatnonzero(units[n:, K.ALIVE] > 0)
+        if focus[0] < 0 and len(enemies):
+            gaps = units[enemies][:, [K.X, K.Y]] - centre
+            focus[0] = int(enemies[np.argmin(np.einsum("ij,ij->i", gaps, gaps))])
+        actions = {}
+        for agent in obs:
+            if infos[agent]["action_mask"][0]:  # dead this step
+                continue
+            i = env._index[agent]
+            if units[i, K.HEALER] > 0:
+                hurt = np.flatnonzero((allies[:, K.ALIVE] > 0) & (allies[:, K.HEALER] == 0) & (allies[:, K.HP] < allies[:, K.HP_MAX]))
+                t = int(hurt[np.argmin(allies[hurt, K.HP] / allies[hurt, K.HP_MAX])]) if len(hurt) else -1
+                actions[agent] = env.attack_unit(agent, t) if t >= 0 else _STOP
+                continue
+            t = focus[0]
+            if t < 0 or not _can_hit(units, i, t):
+                t = _nearest(units, i, np.array([v for v in enemies if _can_hit(units, i, v)], int))
+            actions[agent] = env.attack_unit(agent, t - n) if t >= 0 else _STOP
         return actions
 
     return act
