@@ -235,18 +235,20 @@ def _is_attacking(units: np.ndarray, v: int, u: int) -> bool:
 
 @njit(cache=True)
 def _acquire(units: np.ndarray, u: int) -> int:
-    """SC2's target acquisition for an attack-moving unit: the closest enemy that is attacking u
-    (retaliation, at any distance), else the closest one within u's scan range (edge to edge);
-    -1 if neither exists."""
+    """SC2's target acquisition for an attack-moving unit, among the enemies within u's scan range
+    (edge to edge): the closest one that is attacking u (retaliation), else the closest; -1 if
+    there is none."""
     attacker, attacker_dist = -1, np.inf
     best, best_dist = -1, np.inf
     for v in range(units.shape[0]):
         if not _can_target(units, u, v):
             continue
         d = _distance(units, u, v)
+        if d - units[u, RADIUS] - units[v, RADIUS] > units[u, SCAN_RANGE]:
+            continue
         if d < attacker_dist and _is_attacking(units, v, u):
             attacker, attacker_dist = v, d
-        elif d < best_dist and d - units[u, RADIUS] - units[v, RADIUS] <= units[u, SCAN_RANGE]:
+        elif d < best_dist:
             best, best_dist = v, d
     return attacker if attacker >= 0 else best
 

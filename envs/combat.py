@@ -17,12 +17,41 @@ ally k); SMAC's observation and state layouts and sizes; SMAC's shaped reward sc
 episode return is 20; the per-map episode limit, reported as truncation.
 
 Simplifications (SC2 is far richer): an open square arena without terrain; no projectiles (hits
-land at once); units act one after another within a tick (the team that goes first alternates);
-collisions are a pairwise push-apart of ground units; the colossus beam hits every ground enemy
-within 0.5 of a 3-unit segment through its target, perpendicular to the shot; medivacs heal
-9 hp/s for 1 energy per 3 hp; zealots, colossi and marauders cannot shoot air (the medivac).
-The built-in enemy attack-moves toward the allies' start (engaging the nearest ally in sight);
-enemy medivacs heal the most damaged team-mate in sight and otherwise follow their army.
+land at the end of the tick they are fired in); collisions are a pairwise push-apart of ground
+units; the colossus beam hits every ground enemy within 0.5 of a 3-unit segment through its
+target, perpendicular to the shot; medivacs heal 9 hp/s for 1 energy per 3 hp; zealots, colossi
+and marauders cannot shoot air (the medivac). Each army starts in columns of up to 5 units, 1.5
+apart, 14 from the other army's centre (SMAClite's group centres, beyond sight range), jittered
+by the seed. SMAC's exact layouts are not known here, and a denser block moved the scripted
+teams' win rates (benchmarks/combat_calibration.py) by tens of points.
+
+The built-in enemy follows SC2's per-unit targeting, as SMAC's maps set it up:
+- at reset every enemy gets one attack-move order toward the centre of the allies' start; nothing
+  re-issues orders later;
+- a unit acquires targets only within its scan range, max(5, weapon range + 0.5), edge to edge
+  (a marine 5.5, a stalker 6.5, a colossus 7.5, a zealot 5), not within sight range (9);
+- among those, an enemy that is attacking it (targeting it with the unit inside its weapon
+  range) comes first (retaliation), then the closest;
+- the target sticks until it dies or leaves the unit's weapon range; then the unit acquires
+  again (which may pick the same unit, so it chases a target that is still the best choice);
+- a unit with no target walks on toward the allies' start;
+- enemy medivacs heal the most damaged team-mate in sight and otherwise follow their army.
+No team-level coordination, lowest-hp choice or kiting.
+
+Timing, chosen so that neither side is favoured by the simulation itself:
+- within a tick (1/22.4 s) units decide and move one after another, and the team that goes first
+  alternates from tick to tick; their shots all land at the end of the tick, so a unit killed in
+  that tick still fires and the order of acting never gives a team the first volley;
+- a unit that walks into weapon range fires in the same tick if its weapon is ready;
+- allies get new orders only every 8 ticks (one agent step, as in SMAC) and keep carrying them out
+  in between: an attack order walks into range and fires every time the weapon is ready, a move
+  heads 2 units away, and an ally whose target died, or that was told to stop, holds position
+  and shoots the nearest enemy in weapon range. The enemy re-decides every tick: that is SC2's
+  built-in AI, which reacts every game loop.
+- A learner's attack action needs the target within SMAC's shooting range (6, centre to centre,
+  7 for the colossus). Scripted teams (`heuristic_policy`, `focus_fire_policy`) instead give
+  SMAC's raw attack-unit order through the privileged `CombatEnv.attack_unit`, which any distance
+  allows; learners never see it (masks, spaces and observations are unchanged).
 
 PettingZoo conventions: an agent that dies is terminated on that step and leaves `env.agents`;
 at the end of an episode (win, loss, draw or time limit) every agent in that step's infos gets

@@ -12,7 +12,10 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from envs import _combat_kernels as K
 from envs import COMBAT_MAPS, make_env
-from envs.combat import MAPS, CombatEnv, combat_env, focus_fire_policy, random_policy, write_gif
+from envs import ArrayEnv
+from envs.combat import (
+    MAPS, CombatEnv, combat_env, focus_fire_policy, heuristic_policy, random_policy, write_gif,
+)
 
 # map: (n_agents, n_enemies, n_actions, obs size, state size, episode limit); SMAC's numbers.
 SMAC_SIZES = {
@@ -364,16 +367,248 @@ def test_shields_regenerate_after_ten_seconds() -> None:
     assert units[0, K.SHIELD] == 12
 
 
-# --- baselines and rendering ---------------------------------------------------------------------
+# --- the built-in enemy's targeting (SC2's per-unit rules) ---------------------------------------
+def skirmish(n_allies: int = 2) -> tuple[CombatEnv, np.ndarray]:
+    """Marines: allies in rows 0..n_allies-1, one enemy (row n_allies) at (16, 16) whose
+    attack-move goal lies far to the south, so its walk never brings it toward the allies."""
+    env = combat_env(allies={"marine": n_allies}, enemies={"marine": 1}, episode_limit=10)
+    env.reset(seed=0)
+    units = env._units
+    e = n_allies
+    units[e, [K.X, K.Y]] = (16.0, 16.0)
+    units[e, [K.GOAL_X, K.GOAL_Y]] = (16.0, 0.0)
+    units[:e, K.Y] = 16.0
+    units[:e, K.X] = 0.0
+    return env, units
+
+
+def place(units: np.ndarray, ally: int, gap: float) -> None:
+    """Put ally `ally` west of the enemy (the last row), `gap` apart edge to edge."""
+    e = units.shape[0] - 1
+    units[ally, K.X] = units[e, K.X] - gap - units[ally, K.RADIUS] - units[e, K.RADIUS]
+    units[ally, K.Y] = units[e, K.Y]
+
+
+def enemy_tick(units: np.ndarray) -> int:
+    """One tick of the enemy's own logic; returns the row it targets."""
+    e = units.shape[0] - 1
+    K._act(units, e, 1 / 22.4, np.empty((units.shape[0], 2), np.int64), 0)
+    return int(units[e, K.TARGET])
+
+
+def test_enemy_acquires_only_within_scan_range() -> None:
+    env, units = skirmish(1)
+    assert units[1, K.SCAN_RANGE] == 5.5 and units[1, K.ORDER] == K.ATTACK_MOVE  # max(5, 5 + 0.5)
+    place(units, 0, 7.0)  # inside sight range (9), outside scan range
+    before = units[1, [K.X, K.Y]].copy()
+    assert enemy_tick(units) == -1
+    assert units[1, K.Y] < before[1] and units[1, K.X] == before[0]  # walked on toward its goal
+    place(units, 0, 5.45)
+    assert enemy_tick(units) == 0
+    stalker = combat_env("2s3z")._stats
+    assert stalker[0, K.SCAN_RANGE] == 6.5 and stalker[2, K.SCAN_RANGE] == 5.0  # stalker, zealot
+
+
+def test_enemy_retaliates_first_then_takes_the_closest() -> None:
+    env, units = skirmish(2)
+    place(units, 0, 2.0)  # closest, not attacking
+    place(units, 1, 4.5)  # farther, attacking the enemy from inside its weapon range
+    units[0, K.Y] += 0.5
+    units[1, K.ORDER], units[1, K.TARGET] = K.ATTACK, 2
+    assert enemy_tick(units) == 1
+    units[2, K.TARGET] = -1
+    units[1, K.ORDER], units[1, K.TARGET] = K.STOP, -1  # no longer attacking
+    assert enemy_tick(units) == 0
+    # An attacker outside the scan range is not acquired.
+    units[2, K.TARGET] = -1
+    place(units, 1, 6.0)
+    units[1, K.RANGE] = 6.5
+    units[1, K.ORDER], units[1, K.TARGET] = K.ATTACK, 2
+    assert enemy_tick(units) == 0
+
+
+def test_enemy_target_sticks_until_it_dies_or_leaves_weapon_range() -> None:
+    env, units = skirmish(2)
+    place(units, 1, 4.0)
+    assert enemy_tick(units) == 1
+    place(units, 0, 1.0)  # a closer ally appears: the enemy keeps shooting its target
+    units[0, K.Y] += 0.5
+    assert enemy_tick(units) == 1
+    place(units, 1, 5.2)  # out of weapon range (5), still within scan range: acquire again
+    assert enemy_tick(units) == 0
+    place(units, 1, 4.0)
+    units[0, K.ALIVE] = 0.0  # the target died
+    assert enemy_tick(units) == 1
+
+
+def test_shots_of_a_tick_land_together() -> None:
+    """Two marines in range of each other with 6 hp left: each shot kills, and both fire (a draw)
+    whichever team acts first in the tick (allies in tick 0, the enemy in tick 1)."""
+    for ready_in_tick in (0, 1):
+        env, units = skirmish(1)
+        place(units, 0, 4.0)
+        units[:, K.HP] = 6.0
+        units[:, K.COOLDOWN_LEFT] = (ready_in_tick + 0.5) / 22.4
+        units[0, K.ORDER] = K.STOP
+        K.simulate(units, 1, 2, 1 / 22.4, 32.0, 32.0)
+        assert units[:, K.ALIVE].tolist() == [0.0, 0.0]
+        assert K.outcome(units, 1) == K.DRAW
+
+
+# --- the privileged raw attack order of scripted teams ---------------------------------------------
+def test_attack_unit_walks_in_and_fires_beyond_the_masks() -> None:
+    env = combat_env("3m")
+    obs, infos = env.reset(seed=0)
+    masks_before = env.action_masks()
+    assert not masks_before[:, 6:].any()  # the enemies start out of range
+    ok = {a: 1 for a in env.agents}
+    with pytest.raises(ValueError, match="unavailable"):
+        env.step({**ok, "agent_0": 6})
+    hp = env._units[3, K.HP]
+    steps = 0
+    while env._units[3, K.HP] == hp:
+        action = env.attack_unit("agent_0", 0)
+        assert action == 6
+        obs, _, _, _, infos = env.step({**ok, "agent_0": action})
+        steps += 1
+        assert env.state()[-3 * 9 + 6] == 1  # recorded as attack enemy 0, as SMAC does
+    assert 2 <= steps <= 6  # walked about 8 units at 3.15/s and fired
+    with pytest.raises(ValueError, match="is not a live enemy"):
+        env.attack_unit("agent_0", 7)
+
+
+def test_attack_unit_is_invisible_to_learners_and_lasts_one_step() -> None:
+    env, twin = combat_env("3m"), combat_env("3m")
+    obs, infos = env.reset(seed=1)
+    twin_obs, twin_infos = twin.reset(seed=1)
+    masks = {a: infos[a]["action_mask"].copy() for a in env.agents}
+    env.attack_unit("agent_0", 1)
+    for agent in env.agents:  # masks handed out, the mask table and observations are untouched
+        np.testing.assert_array_equal(infos[agent]["action_mask"], masks[agent])
+        np.testing.assert_array_equal(obs[agent], twin_obs[agent])
+    np.testing.assert_array_equal(env.action_masks(), twin.action_masks())
+    assert env.action_space("agent_0") == twin.action_space("agent_0")
+    assert not hasattr(ArrayEnv(env), "attack_unit")
+    env.step({a: 1 for a in env.agents})  # the permission is spent on this step (it stopped)
+    with pytest.raises(ValueError, match="unavailable"):
+        env.step({a: 1 if a != "agent_0" else 7 for a in env.agents})
+    env.attack_unit("agent_0", 1)
+    env.reset(seed=1)  # reset drops it too
+    with pytest.raises(ValueError, match="unavailable"):
+        env.step({a: 1 if a != "agent_0" else 7 for a in env.agents})
+
+
+def test_attack_unit_checks_its_target() -> None:
+    env = combat_env("MMM")
+    env.reset(seed=0)
+    assert env.unit_types[0] == "medivac" and env.unit_types[1] == "marauder"
+    assert env.enemy_unit_types[0] == "medivac"
+    with pytest.raises(ValueError, match="not a live enemy it can hit"):
+        env.attack_unit("agent_1", 0)  # a marauder cannot shoot the medivac
+    env.attack_unit("agent_3", 0)  # a marine can
+    with pytest.raises(ValueError, match="not a live ally it can heal"):
+        env.attack_unit("agent_0", 0)  # a medivac does not heal itself
+    assert env.attack_unit("agent_0", 5) == 11
+
+
+# --- scripted teams ------------------------------------------------------------------------------
+def attack_targets(actions: dict) -> dict:
+    return {agent: a - 6 for agent, a in actions.items() if a >= 6}
+
+
+def test_heuristic_attacks_the_nearest_enemy_and_keeps_it_until_it_dies() -> None:
+    env = combat_env("8m")
+    obs, infos = env.reset(seed=2)
+    policy = heuristic_policy(env)
+    units, n = env._units, env.n_allies
+    actions = policy(obs, infos)
+    targets = attack_targets(actions)
+    assert len(targets) == 8 and not env.action_masks()[:, 6:].any()  # attack orders out of range
+    for agent, k in targets.items():  # the nearest enemy over the whole map
+        i = env._index[agent]
+        dist = np.linalg.norm(units[n:, [K.X, K.Y]] - units[i, [K.X, K.Y]], axis=1)
+        assert k == int(np.argmin(dist))
+    switches = 0
+    while True:
+        obs, _, _, _, infos = env.step(actions)
+        if not env.agents:
+            break
+        actions = policy(obs, infos)
+        for agent, k in attack_targets(actions).items():
+            if k != targets[agent]:
+                assert units[n + targets[agent], K.ALIVE] == 0  # switched only after a kill
+                switches += 1
+            targets[agent] = k
+    assert switches > 0
+
+
+def test_heuristic_medivac_heals_the_nearest_damaged_ally_and_marauders_skip_medivacs() -> None:
+    env = combat_env("MMM")
+    obs, infos = env.reset(seed=0)
+    policy = heuristic_policy(env)
+    actions = policy(obs, infos)
+    assert actions["agent_0"] == 1  # nobody is hurt yet: the medivac waits
+    obs, _, _, _, infos = env.step(actions)  # mid-episode from here on (the armies are still apart)
+    units = env._units
+    units[5, K.HP] = 10.0
+    units[7, K.HP] = 20.0
+    units[7, [K.X, K.Y]] = units[0, [K.X, K.Y]] + (0.5, 0.0)  # the nearer damaged ally
+    assert policy(obs, infos)["agent_0"] == 6 + 7
+    units[5, [K.X, K.Y]] = units[0, [K.X, K.Y]] + (0.0, 0.3)  # now 5 is nearer, but 7 is kept ...
+    assert policy(obs, infos)["agent_0"] == 6 + 7
+    units[7, K.HP] = units[7, K.HP_MAX]  # ... until it is full
+    assert policy(obs, infos)["agent_0"] == 6 + 5
+    obs, infos = env.reset(seed=1)
+    units[10, [K.X, K.Y]] = units[1, [K.X, K.Y]] + (1.0, 0.0)  # the enemy medivac beside a marauder
+    actions = policy(obs, infos)
+    assert actions["agent_1"] not in (1, 6)  # attacks someone, not the nearest unit (the medivac)
+    for seed in range(3):
+        obs, infos = env.reset(seed=seed)
+        while env.agents:
+            actions = policy(obs, infos)
+            assert 6 not in (actions.get("agent_1"), actions.get("agent_2"))
+            obs, _, _, _, infos = env.step(actions)
+
+
+def test_scripted_teams_are_deterministic_per_seed() -> None:
+    for make in (heuristic_policy, focus_fire_policy):
+        env = combat_env("2s3z")
+        runs = []
+        for seed in (4, 4, 5):
+            info = play(env, make(env), seed)
+            runs.append((info["episode"]["r"], info["episode"]["l"], env._units.copy()))
+        assert runs[0][:2] == runs[1][:2]
+        np.testing.assert_array_equal(runs[0][2], runs[1][2])
+        assert runs[0][:2] != runs[2][:2]
+
+
 @pytest.mark.parametrize("map_name", ["3m", "2s3z"])
-def test_focus_fire_beats_random(map_name: str) -> None:
-    n = 60
+def test_scripted_teams_beat_random(map_name: str) -> None:
+    n = 40
     env = combat_env(map_name)
-    scripted = np.mean([play(env, focus_fire_policy(env), seed)["battle_won"] for seed in range(n)])
     rng = np.random.default_rng(0)
     rand = np.mean([play(env, random_policy(rng), seed)["battle_won"] for seed in range(n)])
-    print(f"{map_name}: focus fire wins {scripted:.0%}, random wins {rand:.0%} of {n}")
-    assert scripted >= rand + 0.2
+    for make in (heuristic_policy, focus_fire_policy):
+        scripted = np.mean([play(env, make(env), seed)["battle_won"] for seed in range(n)])
+        print(f"{map_name}: {make.__name__} wins {scripted:.0%}, random wins {rand:.0%} of {n}")
+        assert scripted >= rand + 0.4
+
+
+def test_focus_fire_beats_the_heuristic_on_3m() -> None:
+    """SMAC's docs call focus fire a winning strategy on the mirror maps."""
+    n = 60
+    env = combat_env("3m")
+    rates = [np.mean([play(env, make(env), seed)["battle_won"] for seed in range(n)])
+             for make in (heuristic_policy, focus_fire_policy)]
+    assert rates[1] >= rates[0] + 0.1 and rates[1] >= 0.6
+
+
+def test_wilson_interval() -> None:
+    from benchmarks.combat_calibration import wilson_interval
+
+    low, high = wilson_interval(100, 200)
+    assert (round(low, 3), round(high, 3)) == (0.431, 0.569)
+    assert wilson_interval(0, 200)[0] == 0.0 and round(wilson_interval(0, 200)[1], 3) == 0.019
 
 
 def test_render_and_gif(tmp_path) -> None:
