@@ -15,11 +15,18 @@ Implementation details (the numbers mark the code below):
      tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id.
  [2] Centralised critic on [global state, one-hot agent id], shared by all agents, with value
      normalisation (the critic predicts normalised values; GAE uses denormalised ones).
- [3] Continuous actions: a diagonal Gaussian whose mean and log-std both come from the head (so
-     adapters adapt both, as in the paper), *not* tanh-squashed: the squashed Gaussian's log-prob
-     needs the atanh of stored actions, which is unstable at the bounds, and MAPPO's public code
-     uses an unsquashed Gaussian. Sampled actions are clipped to the bounds only when sent to the
-     env. Discrete actions: masked categorical (masked in sampling, log-prob and entropy).
+ [3] Continuous actions: the paper code's head (its `gaussian_version: 3`). The mean comes from
+     `head.mean`; the std is state-independent, std = 0.5 * sigmoid(p), one p per action dim
+     (per group for NPS / MTL / SePS), starting at p = 1 (std 0.37). In phase 2 each agent gets a
+     rank-r adapter on p, like on every weight (sb3_lorasa/networks.py `GaussianHead`). Our first
+     head gave a state-dependent log-std; with no entropy bonus it collapsed to std 0.08 and
+     Walker 3x2 stalled near a return of 120. The Gaussian is over the pre-squash action u, and
+     the buffer stores u: with --squash-actions the env gets tanh(u) rescaled to its bounds, with
+     --no-squash-actions it gets u clipped to them. Storing u needs no atanh of saturated
+     actions, and the tanh Jacobian of the squashed log-prob does not depend on the policy, so it
+     cancels in PPO's ratio: the loss uses log N(u) (tests/test_gaussian_head.py checks this
+     against SB3's squashed distribution). The entropy is that of N(u). SQUASH_CHOICE
+     Discrete actions: masked categorical (masked in sampling, log-prob and entropy).
  [4] Rollouts store the GRU state each agent had before each step; the state resets at episode starts.
  [5] Proper time limits: on truncation the reward is bootstrapped with gamma * V(final state),
      then SB3's RolloutBuffer computes GAE (agents are folded into its env axis).
@@ -48,6 +55,8 @@ Implementation details (the numbers mark the code below):
 [15] The k-th agent of the order clips its corrected ratio at eps * (0.5 * k / N + 0.5).
 [16] Loop orders: `agent` (each agent runs all epochs, then the next) or `ppo` (every epoch loops
      over the agents). One agent reduces every A2PO piece to MAPPO's (tests/test_a2po.py).
+
+The differences from the paper's code that both scripts share are listed in algos/mappo_lora.py.
 """
 
 from __future__ import annotations
@@ -80,6 +89,7 @@ from sb3_lorasa.common import (
     check_compatible,
     evaluate,
     flat_actions,
+    load_backbone,
     load_checkpoint,
     make_array_env,
     make_vec_env,
@@ -140,6 +150,8 @@ class Args:
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
+    squash_actions: bool = True
+    """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
     sharing: Literal["ps", "nps", "mtl", "seps"] = "ps"
     """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head;
     seps: one network per cluster of agents [12]"""
@@ -231,13 +243,17 @@ PAPER_SWITCH = {
 PAPER_BUDGET, MIN_SWITCH_FRACTION = 12e6, 0.3
 
 
+def default_switch_step(env: str, total_timesteps: int) -> int:
+    """The paper's switch point as a fraction of its budget, times `total_timesteps`, but at least 30%."""
+    return int(max(PAPER_SWITCH.get(env, 0.0) / PAPER_BUDGET, MIN_SWITCH_FRACTION) * total_timesteps)
+
+
 def resolve_args(args: Args, discrete: bool) -> Args:
     """Fill the per-env defaults (None fields) and check every flag, one clear error each."""
     defaults = {**(COMBAT_DEFAULTS if discrete else MAMUJOCO_DEFAULTS), **ENV_DEFAULTS.get(args.env, {})}
     args = replace(args, **{k: v for k, v in defaults.items() if getattr(args, k) is None})
     if args.switch_step is None:
-        fraction = max(PAPER_SWITCH.get(args.env, 0.0) / PAPER_BUDGET, MIN_SWITCH_FRACTION)
-        args = replace(args, switch_step=int(fraction * args.total_timesteps))
+        args = replace(args, switch_step=default_switch_step(args.env, args.total_timesteps))
     if args.lora_alpha is None:
         args = replace(args, lora_alpha=float(max(args.rank, 1)))
     if args.others_clip is None:
@@ -296,7 +312,14 @@ def method_name(args: Args) -> str:
 
 def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[int] | None = None) -> RecurrentActor:
     return RecurrentActor(
-        spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, args.hidden_size, args.sharing, clusters
+        spec.obs_dim,
+        spec.n_agents,
+        spec.action_dim,
+        spec.discrete,
+        args.hidden_size,
+        args.sharing,
+        clusters,
+        args.squash_actions,
     ).to(device)
 
 
@@ -308,6 +331,7 @@ def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
         "hidden_size": args.hidden_size,
         "sharing": args.sharing,
         "clusters": clusters,
+        "squash_actions": args.squash_actions,
     }
 
 
@@ -510,7 +534,7 @@ def main(args: Args) -> Path:
         check_compatible(pretrained["arch"], architecture(spec, args, clusters), f"--pretrained {args.pretrained}")
         if pretrained["phase"] != 1:
             raise ConfigError(f"--pretrained {args.pretrained}: expected a phase-1 (no adapters) checkpoint")
-        actor.load_state_dict(pretrained["actor"])
+        load_backbone(actor, pretrained["actor"], f"--pretrained {args.pretrained}")
         critic.load_state_dict(pretrained["critic"])
         value_norm.load_state_dict(pretrained["value_norm"])
         critic_optimizer.load_state_dict(pretrained["critic_optimizer"])
@@ -523,7 +547,7 @@ def main(args: Args) -> Path:
         if adapters:
             load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
             actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
-        actor.load_state_dict(backbone["actor"], strict=False)
+        load_backbone(actor, backbone["actor"], f"--resume {args.resume}")
         critic.load_state_dict(backbone["critic"])
         value_norm.load_state_dict(backbone["value_norm"])
         actor_optimizer.load_state_dict(backbone["actor_optimizer"])
@@ -643,7 +667,7 @@ def main(args: Args) -> Path:
                     values_norm = critic(state)
                     values = value_norm.denormalize(values_norm)
                 actions = actions.reshape(E, N) if spec.discrete else actions.reshape(E, N, -1)
-                step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec))
+                step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec, actor.squash))
                 rewards = np.repeat(rewards[:, None], N, axis=1).astype(np.float32)
                 for e, info in enumerate(infos):
                     if dones[e] and info.get("TimeLimit.truncated", False):  # [5] bootstrap at time limits
@@ -838,7 +862,7 @@ def eval_only(args: Args) -> Path:
     actor = make_actor(spec, saved, torch.device(args.device), clusters)
     if adapters:
         load_lora_state_dict(actor, adapters)
-    actor.load_state_dict(backbone["actor"], strict=False)
+    load_backbone(actor, backbone["actor"], f"--checkpoint {args.checkpoint}")
     frames: list | None = [] if args.capture_gif else None
     result = evaluate(
         actor, env, spec, 1 if args.capture_gif else args.eval_episodes, args.seed + 10_000, args.device, frames

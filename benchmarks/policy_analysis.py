@@ -37,6 +37,8 @@ PAPER_NAMES = {  # the row labels of the paper's norm tables
     "gru.hidden_proj": "GRU h proj 5",
     "fc6": "Linear 6",
     "head": "Linear 7",
+    "head.mean": "Linear 7 (mean)",
+    "head.std_logit": "Linear 7 (std)",
 }
 
 

@@ -23,7 +23,7 @@ import torch
 from scipy.stats import wasserstein_distance
 
 import envs
-from sb3_lorasa.common import EnvSpec, load_checkpoint, make_array_env, policy_step
+from sb3_lorasa.common import EnvSpec, load_backbone, load_checkpoint, make_array_env, policy_step
 from sb3_lorasa.lora import AgentLinear, agent_layers, load_lora_state_dict, merge_lora
 from sb3_lorasa.networks import RecurrentActor
 
@@ -60,10 +60,11 @@ def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
         arch["hidden_size"],
         arch["sharing"],
         arch.get("clusters"),
+        arch.get("squash_actions", True),
     )
     if adapters:
         load_lora_state_dict(actor, adapters)
-    actor.load_state_dict(backbone["actor"], strict=False)  # the backbone file holds no adapters
+    load_backbone(actor, backbone["actor"], f"checkpoint {str(checkpoint)!r}")
     return actor.eval(), backbone
 
 

@@ -93,11 +93,17 @@ class EnvSpec:
         }
 
 
-def to_env_actions(actions: torch.Tensor, spec: EnvSpec) -> np.ndarray:
-    """Policy actions `(E, N, ...)` -> what `ArrayEnv.step` takes (continuous: clipped to the bounds)."""
+def to_env_actions(actions: torch.Tensor, spec: EnvSpec, squash: bool = False) -> np.ndarray:
+    """Policy actions `(E, N, ...)` -> what `ArrayEnv.step` takes.
+
+    Continuous actions are the Gaussian samples `u`: with `squash`, `tanh(u)` rescaled from
+    (-1, 1) to the env's bounds; otherwise `u` clipped to the bounds.
+    """
     actions = actions.cpu().numpy()
     if spec.discrete:
         return actions.astype(np.int64)
+    if squash:
+        return spec.action_low + (np.tanh(actions) + 1.0) * 0.5 * (spec.action_high - spec.action_low)
     return np.clip(actions, spec.action_low, spec.action_high)
 
 
@@ -241,6 +247,21 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict | None, Any | None]:
     return backbone, adapters, env_state
 
 
+def load_backbone(actor: torch.nn.Module, weights: dict, what: str) -> None:
+    """Load a checkpoint's actor weights (saved without adapters) into `actor`, refusing any
+    layout that does not fit (a checkpoint of an older version, say) with one clear error."""
+    try:
+        result = actor.load_state_dict(weights, strict=False)
+    except RuntimeError as err:  # a shape mismatch
+        raise ConfigError(f"{what}: the actor weights do not fit this architecture: {err}") from None
+    missing = [k for k in result.missing_keys if ".lora_" not in k]
+    if missing or result.unexpected_keys:
+        raise ConfigError(
+            f"{what}: the actor weights do not fit this architecture (missing {missing}, unexpected "
+            f"{result.unexpected_keys}); was the checkpoint written by another version?"
+        )
+
+
 def check_compatible(meta: dict, expected: dict, what: str) -> None:
     """Refuse a checkpoint made for another env or architecture, naming the first difference."""
     for key, value in expected.items():
@@ -279,7 +300,7 @@ def policy_step(
     masks = torch.as_tensor(obs["action_mask"], device=hidden.device) if spec.discrete else None
     action = action_distribution(out, log_std, masks).get_actions(deterministic=deterministic)
     action = action.reshape(spec.n_agents) if spec.discrete else action.reshape(spec.n_agents, -1)
-    return to_env_actions(action, spec), hidden
+    return to_env_actions(action, spec, policy.squash), hidden
 
 
 @torch.no_grad()

@@ -7,21 +7,30 @@ Actor (the paper's 7 adaptable layers, hidden 64, ReLU):
 Every adaptable layer is an `AgentLinear`, so one class builds every sharing scheme through its
 group table: PS (1 group), NPS (one group per agent), MTL (shared trunk, per-agent head) and
 SePS (one group per cluster). LoRASA's adapters go on top of any of them with `add_lora`.
+
+For continuous actions the head is a `GaussianHead`: the mean comes from `head.mean` and the
+state-independent std from `head.std_logit`, both agent-indexed, so adapters, merging and group
+tables cover the std exactly as they cover every weight.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_lorasa.lora import AgentGRU, AgentLinear
 
 ACTOR_LAYERS = ("fc1", "fc2", "fc3", "gru.input_proj", "gru.hidden_proj", "fc6", "head")
 SHARING_MODES = ("ps", "nps", "mtl", "seps")
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+# Continuous actions: std = STD_SCALE * sigmoid(p) with a state-independent parameter p per action
+# dim, as in the paper's code (HATRPO/HARL's parametrisation). The std stays in (0, 0.5): it can
+# neither blow up nor collapse to 0 within a few updates; p starts at 1, so std starts at 0.37.
+STD_SCALE, STD_LOGIT_INIT = 0.5, 1.0
 
 
 def layer_init(layer: AgentLinear, gain: float = float(np.sqrt(2))) -> AgentLinear:
@@ -51,11 +60,40 @@ def group_tables(sharing: str, n_agents: int, clusters: Sequence[int] | None = N
     raise ValueError(f"unknown sharing mode {sharing!r}; choose from {', '.join(SHARING_MODES)}")
 
 
+class GaussianHead(nn.Module):
+    """Mean `head.mean(x)` and state-independent std `STD_SCALE * sigmoid(p)` of a diagonal Gaussian.
+
+    `p` is the weight `(n_groups, action_dim, 1)` of `head.std_logit`, an `AgentLinear` from a
+    constant input of 1. So PS shares one `p`, NPS/MTL/SePS keep one per group, and with adapters
+    agent i uses `p[g(i)] + (alpha / r) B_i A_i` (B_i: `action_dim x r`, A_i: `r x 1`): the paper's
+    per-agent adapter on the log-std, counted like any layer's, `r * (1 + action_dim)` per agent.
+    """
+
+    def __init__(
+        self, hidden_size: int, action_dim: int, n_agents: int, n_groups: int, group_of_agent: Sequence[int] | None
+    ) -> None:
+        super().__init__()
+        self.mean = layer_init(AgentLinear(hidden_size, action_dim, n_agents, n_groups, group_of_agent), gain=0.01)
+        self.std_logit = AgentLinear(1, action_dim, n_agents, n_groups, group_of_agent, bias=False)
+        nn.init.constant_(self.std_logit.weight, STD_LOGIT_INIT)
+
+    def log_std(self) -> torch.Tensor:
+        """`(action_dim,)` when one `p` serves every agent, else `(n_agents, action_dim)`."""
+        weight, _ = self.std_logit.effective_params()
+        return F.logsigmoid(weight[..., 0]) + math.log(STD_SCALE)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.mean(x)
+        return mean, self.log_std().expand_as(mean)
+
+
 class RecurrentActor(nn.Module):
     """Agent-indexed recurrent policy. Inputs are `(T, B, n_agents, obs_dim)`.
 
-    Discrete actions: the head gives logits. Continuous actions: the head gives the mean and
-    log-std of a diagonal Gaussian, so per-agent adapters on the head adapt both (as in the paper).
+    Discrete actions: the head gives logits. Continuous actions: a `GaussianHead` gives the mean
+    and the (state-independent) log-std of a diagonal Gaussian over the pre-squash action `u`;
+    with `squash` the env receives `tanh(u)` rescaled to its bounds, else `u` clipped to them
+    (`sb3_lorasa.common.to_env_actions`).
     """
 
     def __init__(
@@ -67,9 +105,11 @@ class RecurrentActor(nn.Module):
         hidden_size: int = 64,
         sharing: str = "ps",
         clusters: Sequence[int] | None = None,
+        squash: bool = True,
     ) -> None:
         super().__init__()
         self.n_agents, self.action_dim, self.discrete = n_agents, action_dim, discrete
+        self.squash = squash and not discrete
         self.hidden_size = hidden_size
         (n_trunk, trunk_groups), (n_head, head_groups) = group_tables(sharing, n_agents, clusters)
         in_size = obs_dim + n_agents
@@ -83,8 +123,10 @@ class RecurrentActor(nn.Module):
         layer_init(self.gru.hidden_proj, 1.0)
         self.gru_norm = nn.LayerNorm(hidden_size)
         self.fc6 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
-        head_out = action_dim if discrete else 2 * action_dim
-        self.head = layer_init(AgentLinear(hidden_size, head_out, n_agents, n_head, head_groups), gain=0.01)
+        if discrete:
+            self.head = layer_init(AgentLinear(hidden_size, action_dim, n_agents, n_head, head_groups), gain=0.01)
+        else:
+            self.head = GaussianHead(hidden_size, action_dim, n_agents, n_head, head_groups)
 
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.zeros(batch, self.n_agents, self.hidden_size, device=device)
@@ -103,11 +145,10 @@ class RecurrentActor(nn.Module):
         x = torch.relu(self.fc3(x))
         x, hidden = self.gru(x, hidden, episode_starts)
         x = torch.relu(self.fc6(self.gru_norm(x)))
-        out = self.head(x)
         if self.discrete:
-            return out, None, hidden
-        mean, log_std = out.chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), hidden
+            return self.head(x), None, hidden
+        mean, log_std = self.head(x)
+        return mean, log_std, hidden
 
 
 class Critic(nn.Module):

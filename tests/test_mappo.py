@@ -12,6 +12,7 @@ from _scripts import ROOT, last, load_script, read_csv
 from _scripts import quick_args as shared_quick_args
 
 from sb3_lorasa.common import ConfigError, load_checkpoint
+from sb3_lorasa.lora import agent_layers
 
 mappo = load_script("mappo_lora")
 
@@ -70,7 +71,9 @@ def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
     for key, value in ps_backbone["actor"].items():
         assert torch.equal(value, backbone["actor"][key]), key
     assert any(not torch.equal(ps_backbone["critic"][k], v) for k, v in backbone["critic"].items())
-    assert set(adapters) == set(mappo.ACTOR_LAYERS)
+    adaptable = set(agent_layers(mappo.make_actor(spec, args, "cpu")))
+    assert set(adapters) == adaptable  # every layer: MaMuJoCo's head is head.mean and head.std_logit
+    assert ("head.std_logit" in adaptable) == (env == MUJOCO)
     assert all(entry["lora_B"].abs().max() > 0 for entry in adapters.values())
     for entry in adapters.values():
         assert set(entry) == {"lora_A", "lora_B", "alpha"}  # the adapter file holds only adapters
