@@ -21,7 +21,10 @@ Implementation details (the numbers mark the code below):
      --no-squash-actions it gets u clipped to them. Storing u needs no atanh of saturated
      actions, and the tanh Jacobian of the squashed log-prob does not depend on the policy, so it
      cancels in PPO's ratio: the loss uses log N(u) (tests/test_gaussian_head.py checks this
-     against SB3's squashed distribution). The entropy is that of N(u). SQUASH_CHOICE
+     against SB3's squashed distribution). The entropy is that of N(u). Squashing is the
+     default by a side-by-side measurement (MAPPO PS, seeds 1 and 2, greedy eval at 500k steps):
+     halfcheetah2x3 tanh 704 / 1033 vs clip 693 / 894; walker3x2 tanh 472 / 509 vs clip 423 / 154
+     (`python algos/mappo_lora.py --env ENV --seed S [--no-squash-actions]`, read at 500k).
      Discrete actions: masked categorical (masked in sampling, log-prob and entropy).
  [4] Rollouts store the GRU state each agent had before each step; the state resets at episode starts.
  [5] Proper time limits: on truncation the reward is bootstrapped with gamma * V(final state),

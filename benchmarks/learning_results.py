@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import importlib.util
 import shlex
 import shutil
@@ -59,12 +60,19 @@ def budget_of(env: str, total_timesteps: int | None) -> int:
     return total_timesteps or DEFAULT_BUDGET[envs.is_mamujoco(env)]
 
 
-def switch_step(algo: str, env: str, budget: int) -> int:
-    """The training script's default switch step (its `default_switch_step`)."""
+@functools.cache
+def load_script(algo: str):
+    """`algos/<algo>_lora.py` as a module (a file, not an installed package)."""
     spec = importlib.util.spec_from_file_location(f"{algo}_lora", ROOT / "algos" / f"{algo}_lora.py")
     script = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = script  # its dataclasses look their module up
     spec.loader.exec_module(script)
-    return script.default_switch_step(env, budget)
+    return script
+
+
+def switch_step(algo: str, env: str, budget: int) -> int:
+    """The training script's default switch step."""
+    return load_script(algo).default_switch_step(env, budget)
 
 
 def run_dir(runs_dir: Path, algo: str, env: str, method: str, seed: int, budget: int) -> Path:
