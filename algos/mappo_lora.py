@@ -129,8 +129,8 @@ class Args:
     """discount factor"""
     gae_lambda: float | None = None
     """GAE lambda (default: 0.93 MaMuJoCo, 0.9 Humanoid, 0.95 combat, 0.9 3s5z_vs_3s6z)"""
-    num_minibatches: int = 1
-    """minibatches per epoch (the paper uses 1)"""
+    num_minibatches: int | None = None
+    """minibatches per epoch (default: 4 MaMuJoCo, 1 combat; the paper uses 1 with 16-32x larger rollouts)"""
     update_epochs: int | None = None
     """epochs per update (default: 5, Ant 8)"""
     clip_coef: float = 0.2
@@ -201,11 +201,27 @@ class Args:
     """run folder name (default: <env>__<algo>__<method>__<seed>__<time>)"""
 
 
+# MaMuJoCo: 4 minibatches, not the paper's 1. With our 2000-step rollouts (the paper's are 16-32x
+# larger), 1 minibatch gives 5 Adam steps per update, and PPO's KL per update stays near 0.005.
+# Measured side by side (MAPPO PS, greedy eval, seeds 1 / 2): halfcheetah2x3 at 300k steps 1936 /
+# 1930 with 4 minibatches, 212 / 654 with 1 (KL per update 0.010 vs 0.005; 1.2x the time per step).
 MAMUJOCO_DEFAULTS = dict(
-    total_timesteps=1_000_000, num_steps=250, learning_rate=3e-4, gae_lambda=0.93, update_epochs=5, ent_coef=0.0
+    total_timesteps=1_000_000,
+    num_steps=250,
+    num_minibatches=4,
+    learning_rate=3e-4,
+    gae_lambda=0.93,
+    update_epochs=5,
+    ent_coef=0.0,
 )
 COMBAT_DEFAULTS = dict(
-    total_timesteps=500_000, num_steps=100, learning_rate=5e-4, gae_lambda=0.95, update_epochs=5, ent_coef=0.01
+    total_timesteps=500_000,
+    num_steps=100,
+    num_minibatches=1,
+    learning_rate=5e-4,
+    gae_lambda=0.95,
+    update_epochs=5,
+    ent_coef=0.01,
 )
 ENV_DEFAULTS = {
     "ant4x2": dict(update_epochs=8),

@@ -199,22 +199,20 @@ def test_ps_learns_2s3z(tmp_path):
 
 @pytest.mark.slow
 def test_ps_learns_halfcheetah2x3(tmp_path):
-    """PS reaches a greedy return of at least 500 on halfcheetah2x3 within 300k env steps (the best
-    of the evaluations every 50k steps; about 4 minutes on one core). Measured with seed 1: 818 at
-    50k, 212 at 300k (seed 2: 654 at 300k). The head before the paper's sigmoid std peaked at 177
-    by 300k steps, so this catches a regression of the continuous-action path.
+    """PS reaches a greedy return of at least 500 on halfcheetah2x3 within 300k env steps (about
+    5 minutes on one core). Measured with seed 1: 1936 at 300k (seed 2: 1930). The head before the
+    paper's sigmoid std peaked at 177 by 300k steps, and 1 minibatch per epoch (the default before
+    4) reached 212 / 654, so this catches a regression of the continuous-action path.
     """
     args = mappo.Args(
         env="halfcheetah2x3",
         seed=1,
         total_timesteps=300_000,
-        eval_interval=50_000,
+        eval_interval=0,
         eval_episodes=10,
         progress_bar=False,
         runs_dir=str(tmp_path),
         run_name="learn-halfcheetah",
     )
     rows = read_csv(mappo.main(args))
-    evals = [float(r["eval/episodic_return"]) for r in rows if r.get("eval/episodic_return")]
-    assert len(evals) == 6
-    assert max(evals) >= 500
+    assert last(rows, "eval/episodic_return") >= 500
