@@ -51,8 +51,9 @@ configs), on purpose or untested; none of these was changed without a measuremen
    theirs clips a ratio per action dim and sums the clipped terms, which allows larger steps.
  - Rollout: 8 envs x 250 steps = 2000 env steps per update (theirs 16 x 250; Ant 25 x 160), the
    paper's 5 epochs (Ant 8, from the paper's appendix; their configs use 5 / 3 / 3 epochs on
-   HalfCheetah / Walker / Ant). With 1 minibatch that is more updates per env step than theirs,
-   which a 1M-step budget needs.
+   HalfCheetah / Walker / Ant), and 4 minibatches per epoch where they use 1 (measured: see
+   MAMUJOCO_DEFAULTS). That is far more updates per env step than theirs, which a 1M-step budget
+   needs: they train for 12M.
  - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer); an
    MLP critic (theirs recurrent, like the actor).
  - Observations: gymnasium-robotics' defaults, whose local observations include the root's

@@ -177,16 +177,17 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_ps_learns_2s3z(tmp_path):
-    """PS reaches a greedy win rate of at least 0.8 on 2s3z within 200k env steps (about 3 minutes
-    on one core; the README's learning grid measured 0.9 / 0.7 / 0.9 for seeds 1 / 2 / 3).
+    """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 5 minutes
+    on one core). Measured with seed 1 on the combat env with SC2's targeting: 0.7 at 200k, 1.0
+    from 250k on (10 episodes per evaluation).
 
-    3m is the harder map in this env (its built-in enemy focus-fires, so even the scripted
-    focus-fire team wins only 34%): PS measured 0.63 +- 0.29 there at 200k steps.
+    3m learns more slowly here: PS measured 0.6 at 500k (seed 1), below SMAC, where MAPPO solves
+    3m within 500k steps; issue 11 tracks it.
     """
     args = mappo.Args(
         env="2s3z",
         seed=1,
-        total_timesteps=200_000,
+        total_timesteps=300_000,
         eval_interval=0,
         eval_episodes=10,
         progress_bar=False,
