@@ -162,7 +162,8 @@ def run(cell: Cell, runs_dir: Path, extra: list[str]) -> None:
         for cmd in commands(cell, runs_dir, extra):
             if cmd == KEEP_SWITCH:
                 saved = find_checkpoint(cell.path)  # the first leg's last checkpoint: at the switch step
-                shutil.copytree(saved, cell.path / f"switch_{step_of(saved)}")
+                if switch_checkpoint(cell.path) is None:
+                    shutil.copytree(saved, cell.path / f"switch_{step_of(saved)}")
             elif subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT).returncode != 0:
                 ok = False
                 break
