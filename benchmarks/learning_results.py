@@ -108,24 +108,32 @@ class Cell:
         return step_of(start) if start is not None else 0
 
     def curve(self) -> list[dict[str, float]]:
-        """Every evaluation of the run, in step order (total env steps), across its resumed CSV files."""
-        def started_at(csv_path: Path) -> int:  # progress.csv, then progress_resumed_at_<step>.csv
-            return int(csv_path.stem.rsplit("_", 1)[1]) if "resumed" in csv_path.stem else 0
-
-        files = sorted(self.path.glob("progress*.csv"), key=started_at)
-        offset, rows = self.offset(), []
-        for csv_path in files:
-            with open(csv_path) as f:
-                for row in csv.DictReader(f):
-                    if row.get("eval/episodic_return"):
-                        entry = {k.split("/")[1]: float(v) for k, v in row.items() if k.startswith("eval/") and v}
-                        rows.append({"step": float(row["time/total_timesteps"]) + offset, **entry})
-        return rows
+        """Every evaluation of the run, in total env steps; a paired LoRA run's curve starts with
+        its base run's evaluation at the switch step, the policy it starts from."""
+        offset = self.offset()
+        start = [row for row in read_curve(self.base) if row["step"] == offset] if offset else []
+        return start + read_curve(self.path, offset)
 
     def final(self) -> dict[str, float] | None:
         """The last evaluation, if the run reached its budget."""
         curve = self.curve() if (self.path / "checkpoints" / "latest").exists() else []
         return curve[-1] if curve and curve[-1]["step"] >= self.budget else None
+
+
+def read_curve(path: Path, offset: int = 0) -> list[dict[str, float]]:
+    """The evaluations of a run folder in step order (plus `offset`), across its resumed CSV files."""
+
+    def started_at(csv_path: Path) -> int:  # progress.csv, then progress_resumed_at_<step>.csv
+        return int(csv_path.stem.rsplit("_", 1)[1]) if "resumed" in csv_path.stem else 0
+
+    rows = []
+    for csv_path in sorted(path.glob("progress*.csv"), key=started_at):
+        with open(csv_path) as f:
+            for row in csv.DictReader(f):
+                if row.get("eval/episodic_return"):
+                    entry = {k.split("/")[1]: float(v) for k, v in row.items() if k.startswith("eval/") and v}
+                    rows.append({"step": float(row["time/total_timesteps"]) + offset, **entry})
+    return rows
 
 
 KEEP_SWITCH = "keep the switch checkpoint"
@@ -198,6 +206,7 @@ def plot(opts: argparse.Namespace, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     fig, axes = plt.subplots(1, len(opts.envs), figsize=(4.5 * len(opts.envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], opts.envs, strict=True):
@@ -215,6 +224,7 @@ def plot(opts: argparse.Namespace, path: Path) -> None:
                 (line,) = ax.plot(steps, mean, label=f"{label} (n={len(curves)})")
                 ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(env)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:.0f}k"))
         ax.set_xlabel("env steps")
         ax.set_ylabel("greedy eval " + metric(env).replace("_", " "))
         ax.grid(alpha=0.3)
@@ -231,7 +241,7 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["ps", "ps+lora"], choices=list(METHODS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     parser.add_argument("--total-timesteps", type=int, help="budget of every run (default: the scripts' default)")
-    parser.add_argument("--extra-flags", default="", help="flags added to every run (--extra-flags=--no-squash-actions)")
+    parser.add_argument("--extra-flags", default="", help="flags for every run (--extra-flags=--no-squash-actions)")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (each on one torch thread)")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/learning_results"))
     parser.add_argument("--table-only", action="store_true", help="print the table of finished runs, run nothing")

@@ -57,6 +57,9 @@ def test_lora_run_starts_from_the_base_runs_switch_checkpoint(tmp_path):
 
     write_run(lora.path, [2_000, 6_800], [10.0, 20.0])
     assert [row["step"] for row in lora.curve()] == [5_200, 10_000]  # drawn from the switch step on
+    write_run(base.path, [1_600, 3_200], [1.0, 5.0])
+    curve = lora.curve()  # now it starts with the base run's evaluation of the policy it starts from
+    assert [(row["step"], row["episodic_return"]) for row in curve] == [(3_200, 5.0), (5_200, 10.0), (10_000, 20.0)]
     assert lora.final() == {"step": 10_000, "episodic_return": 20.0}
     (resume,) = lr.commands(lora, tmp_path, [])
     assert flag(resume, "--resume") == str(lora.path) and flag(resume, "--total-timesteps") == "6800"
