@@ -40,7 +40,10 @@ Implementation details (the numbers mark the code below):
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with the default dummy vec env) the envs themselves,
-     so a resumed run continues exactly.
+     so a resumed run continues exactly. backbone.pt / adapters.pt hold only tensors and plain
+     data, read with torch.load(weights_only=True); only `--resume` unpickles the envs (envs.pkl),
+     so resume only your own runs. The run folder's metadata.json and every checkpoint record the
+     flags, package versions, git commit and hardware; resume / pretrained warn when versions differ.
 [12] SePS (`--sharing seps`): before training, agents are clustered from the transitions of a
      random policy (sb3_lorasa/seps.py), one network per cluster (`n_groups = k`); the clusters are
      logged and saved in the checkpoint, and resumed / pretrained runs reuse them.
@@ -100,10 +103,13 @@ from sb3_lorasa.common import (
     make_array_env,
     make_vec_env,
     rng_state,
+    run_metadata,
     save_checkpoint,
     set_rng_state,
     to_env_actions,
+    warn_version_changes,
     write_gif,
+    write_metadata,
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
@@ -167,7 +173,8 @@ class Args:
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
     pretrained: str | None = None
-    """start phase 2 at once from this PS run or checkpoint (the paper's two-step recipe)"""
+    """start phase 2 at once from this PS run or checkpoint (the paper's two-step recipe); loaded as
+    weights only, so a checkpoint from anyone is safe"""
     eval_interval: int = 50_000
     """evaluate every this many env steps (0: only at the end)"""
     eval_episodes: int = 10
@@ -175,11 +182,12 @@ class Args:
     save_interval: int = 10
     """save a checkpoint every this many iterations (and at the end and on Ctrl-C)"""
     resume: str | None = None
-    """continue this run dir with its saved flags (only --total-timesteps may change, to extend it)"""
+    """continue this run dir with its saved flags (only --total-timesteps may change, to extend it);
+    this unpickles the saved envs, which can run code: resume only your own runs"""
     eval_only: bool = False
     """only evaluate --checkpoint (adapters merged) and exit"""
     checkpoint: str | None = None
-    """run dir or checkpoint folder for --eval-only"""
+    """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
     """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
     vec_env: Literal["dummy", "subproc"] = "dummy"
@@ -360,7 +368,7 @@ def main(args: Args) -> Path:
         return eval_only(args)
     resumed = None
     if args.resume:
-        resumed = load_checkpoint(args.resume)
+        resumed = load_checkpoint(args.resume, env_state=True)  # [11] the only reader of the pickled envs
         saved = Args(**resumed[0]["args"])
         args = replace(
             saved,
@@ -383,6 +391,7 @@ def main(args: Args) -> Path:
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.distributions.Distribution.set_default_validate_args(False)  # argument checks on every step are costly
     device = torch.device(args.device)
+    metadata = run_metadata(asdict(args), device)  # [11] provenance
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 
     # ---- Actor [1], critic and value normaliser [2] ---------------------------------------------
@@ -412,6 +421,7 @@ def main(args: Args) -> Path:
 
     if pretrained is not None:
         check_compatible(pretrained["arch"], architecture(spec, args, clusters), f"--pretrained {args.pretrained}")
+        warn_version_changes(pretrained.get("metadata"), metadata, f"--pretrained {args.pretrained}")
         if pretrained["phase"] != 1:
             raise ConfigError(f"--pretrained {args.pretrained}: expected a phase-1 (no adapters) checkpoint")
         load_backbone(actor, pretrained["actor"], f"--pretrained {args.pretrained}")
@@ -424,6 +434,7 @@ def main(args: Args) -> Path:
         run_dir = Path(args.resume)
         backbone, adapters, env_state = resumed
         check_compatible(backbone["arch"], architecture(spec, args, clusters), f"--resume {args.resume}")
+        warn_version_changes(backbone.get("metadata"), metadata, f"--resume {args.resume}")
         if adapters:
             load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
             actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
@@ -441,6 +452,7 @@ def main(args: Args) -> Path:
             raise ConfigError(f"run folder {str(run_dir)!r} already has checkpoints: use --resume {run_dir}")
         run_dir.mkdir(parents=True, exist_ok=True)
         env_state = None
+    write_metadata(run_dir, metadata, global_step if resumed else None)
     # A resumed run writes a new CSV file: SB3's CSV writer truncates the file it opens.
     csv_name = f"progress_resumed_at_{global_step}.csv" if resumed else "progress.csv"
     formats = [CSVOutputFormat(str(run_dir / csv_name)), TensorBoardOutputFormat(str(run_dir))]
@@ -479,6 +491,7 @@ def main(args: Args) -> Path:
         backbone = {
             "algo": ALGO,
             "args": asdict(args),
+            "metadata": metadata,
             "arch": architecture(spec, args, clusters),
             "actor": {k: v for k, v in actor.state_dict().items() if ".lora_" not in k},
             "critic": critic.state_dict(),

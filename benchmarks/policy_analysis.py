@@ -13,6 +13,8 @@
 
 Works on checkpoints of algos/mappo_lora.py and algos/a2po_lora.py; a checkpoint from before the
 LoRA switch has no adapters, so its deltas are zero and the delta sparsity column is left out.
+It reads only backbone.pt and adapters.pt, as weights (torch.load(weights_only=True)), so it is
+safe on checkpoints from anyone.
 """
 
 from __future__ import annotations

@@ -47,8 +47,9 @@ def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
 
     The actor is rebuilt from the checkpoint's `arch` entry (env sizes, width, sharing, SePS
     clusters), gets its saved adapters if the run reached phase 2, and is left unmerged, so
-    `layer_norms` and `sparsity_comparison` can see the adapters. Raises `ConfigError` for an
-    unreadable checkpoint.
+    `layer_norms` and `sparsity_comparison` can see the adapters. Only the weights are read
+    (`torch.load(weights_only=True)`, never the pickled envs), so checkpoints from anyone are safe.
+    Raises `ConfigError` for an unreadable checkpoint or one that needs pickle.
     """
     backbone, adapters, _ = load_checkpoint(checkpoint)
     arch = backbone["arch"]

@@ -1,16 +1,22 @@
 """Plumbing shared by `algos/mappo_lora.py` and `algos/a2po_lora.py`.
 
 Nothing here is part of the algorithm: vectorised envs, action distributions over the agent axis,
-value normalisation, atomic checkpoints, deterministic evaluation and GIF capture.
+value normalisation, provenance records, atomic and safely loadable checkpoints, deterministic
+evaluation and GIF capture.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
+import json
 import os
 import pickle
+import platform
 import random
 import shutil
 import signal
+import subprocess
+import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -163,13 +169,96 @@ class ValueNormalizer:
 
 
 # ----------------------------------------------------------------------------------------------
+# Provenance: what produced a run (runs/<name>/metadata.json, and the same record in checkpoints)
+# ----------------------------------------------------------------------------------------------
+VERSIONED_PACKAGES = (
+    "torch",
+    "numpy",
+    "gymnasium",
+    "gymnasium-robotics",
+    "mujoco",
+    "pettingzoo",
+    "stable-baselines3",
+    "numba",
+)
+METADATA_FILE = "metadata.json"
+
+
+def _package_version(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _git_state() -> dict:
+    """The commit of this source checkout and whether tracked files differ from it (untracked
+    files such as run folders do not count); None where there is no git or no repository."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*cmd: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *cmd], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"commit": commit, "dirty": None if status is None else bool(status)}
+
+
+def run_metadata(flags: dict, device: torch.device | str) -> dict:
+    """The resolved flags, package versions, git commit and hardware (no hostname) of this process."""
+    device = torch.device(device)
+    hardware = {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "device": str(device)}
+    if device.type == "cuda":
+        hardware["gpu"] = torch.cuda.get_device_name(device)
+    return {
+        "flags": flags,
+        "versions": {"python": platform.python_version(), **{n: _package_version(n) for n in VERSIONED_PACKAGES}},
+        "git": _git_state(),
+        "hardware": hardware,
+    }
+
+
+def write_metadata(run_dir: Path, metadata: dict, resumed_at: int | None = None) -> Path:
+    """`run_dir/metadata.json`; a resumed run adds `metadata_resumed_at_<step>.json` beside it."""
+    name = METADATA_FILE if resumed_at is None else f"metadata_resumed_at_{resumed_at}.json"
+    path = run_dir / name
+    _atomic_write_text(path, json.dumps(metadata, indent=2, default=str) + "\n")
+    return path
+
+
+def version_changes(saved: dict, current: dict) -> list[str]:
+    """`"<package> <saved> -> <current>"` for each version that differs between two records."""
+    saved_versions = saved.get("versions", {})
+    return [
+        f"{name} {saved_versions.get(name)} -> {version}"
+        for name, version in current["versions"].items()
+        if saved_versions.get(name) != version
+    ]
+
+
+def warn_version_changes(saved: dict | None, current: dict, what: str) -> None:
+    """One line on stderr when a checkpoint was written with other package versions (or records none)."""
+    if saved is None:
+        print(f"warning: {what} records no versions (written by an older sb3-lorasa)", file=sys.stderr)
+    elif changes := version_changes(saved, current):
+        print(f"warning: {what} was written with other versions: {', '.join(changes)}", file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------------------------
 # Checkpoints: one folder per save, written under a temporary name and renamed (atomic)
 # ----------------------------------------------------------------------------------------------
 BACKBONE_FILE, ADAPTERS_FILE, ENVS_FILE, LATEST_FILE = "backbone.pt", "adapters.pt", "envs.pkl", "latest"
 
 
 def rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The global RNG states as tensors and plain Python data (loadable with `weights_only=True`)."""
+    numpy_state = np.random.get_state(legacy=False)
+    numpy_state["state"]["key"] = numpy_state["state"]["key"].tolist()
+    return {"torch": torch.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
 
 
 def set_rng_state(state: dict) -> None:
@@ -191,7 +280,10 @@ def save_checkpoint(
     """Write `run_dir/checkpoints/step_<step>/` atomically and point `latest` at it.
 
     `backbone.pt` holds everything but the adapters; `adapters.pt` holds only the adapters
-    (`lora_state_dict`), so a fine-tuned policy ships as a small file beside the backbone.
+    (`lora_state_dict`), so a fine-tuned policy ships as a small file beside the backbone. Both
+    hold only tensors and plain Python data: `load_checkpoint` reads them with `weights_only=True`.
+    `envs.pkl` (the envs themselves, for `--resume`) is a pickle. At every moment `latest` names a
+    complete folder, so a kill at any point leaves a checkpoint to resume from.
     """
     root = run_dir / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
@@ -205,10 +297,15 @@ def save_checkpoint(
 
         with open(tmp / ENVS_FILE, "wb") as f:
             cloudpickle.dump(env_state, f)
-    if final.exists():
+    if final.exists():  # the same step saved again: `latest` names the complete new copy meanwhile
+        _atomic_write_text(root / LATEST_FILE, tmp.name)
         shutil.rmtree(final)
-    os.replace(tmp, final)
-    _atomic_write_text(root / LATEST_FILE, final.name)
+        shutil.copytree(tmp, final)
+        _atomic_write_text(root / LATEST_FILE, final.name)
+        shutil.rmtree(tmp)
+    else:
+        os.replace(tmp, final)
+        _atomic_write_text(root / LATEST_FILE, final.name)
     older = sorted(p for p in root.glob("step_*") if p != final)
     for old in older[: max(len(older) - (keep - 1), 0)]:
         shutil.rmtree(old, ignore_errors=True)
@@ -228,23 +325,46 @@ def find_checkpoint(path: str | Path) -> Path:
     raise ConfigError(f"no checkpoint found at {str(path)!r} (expected a run dir, or a folder with {BACKBONE_FILE})")
 
 
-def load_checkpoint(path: str | Path) -> tuple[dict, dict | None, Any | None]:
-    """`(backbone, adapters or None, env_state or None)` of the checkpoint at `path`."""
+def _load_weights(file: Path, trusted: bool) -> Any:
+    """`torch.load(weights_only=True)`: tensors and plain data only, so a crafted file cannot run
+    code. `trusted` (your own run, for `--resume`) also reads files of older versions, which pickled
+    numpy RNG states."""
+    try:
+        return torch.load(file, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        if trusted:
+            return torch.load(file, map_location="cpu", weights_only=False)
+        raise ConfigError(
+            f"refused {str(file)!r}: it holds pickled Python objects, which could run code, so it is not "
+            "loaded (a checkpoint written by an older sb3-lorasa version is like that: only --resume of "
+            "your own run reads it)"
+        ) from None
+
+
+def load_checkpoint(path: str | Path, env_state: bool = False) -> tuple[dict, dict | None, Any | None]:
+    """`(backbone, adapters or None, env_state or None)` of the checkpoint at `path`.
+
+    `backbone.pt` and `adapters.pt` are read with `torch.load(weights_only=True)` (a file that
+    needs pickle is refused with `ConfigError`), so checkpoints from anyone may be evaluated or
+    fine-tuned. Only `env_state=True` (`--resume` of your own run) unpickles `envs.pkl`, which
+    can run arbitrary code.
+    """
     folder = find_checkpoint(path)
     try:
-        backbone = torch.load(folder / BACKBONE_FILE, map_location="cpu", weights_only=False)
-        adapters = (
-            torch.load(folder / ADAPTERS_FILE, map_location="cpu", weights_only=False)
-            if (folder / ADAPTERS_FILE).exists()
-            else None
-        )
-        env_state = None
-        if (folder / ENVS_FILE).exists():
+        backbone = _load_weights(folder / BACKBONE_FILE, env_state)
+        adapters = _load_weights(folder / ADAPTERS_FILE, env_state) if (folder / ADAPTERS_FILE).exists() else None
+        envs_now = None
+        if env_state and (folder / ENVS_FILE).exists():
             with open(folder / ENVS_FILE, "rb") as f:
-                env_state = pickle.load(f)
+                envs_now = pickle.load(f)
+    except ConfigError:
+        raise
     except Exception as err:  # a truncated or foreign file: say which, not a deep trace
-        raise ConfigError(f"cannot read checkpoint {str(folder)!r}: {err}") from None
-    return backbone, adapters, env_state
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"cannot read checkpoint {str(folder)!r}: {first_line}") from None
+    if not isinstance(backbone, dict) or not (adapters is None or isinstance(adapters, dict)):
+        raise ConfigError(f"cannot read checkpoint {str(folder)!r}: not a checkpoint of sb3-lorasa")
+    return backbone, adapters, envs_now
 
 
 def load_backbone(actor: torch.nn.Module, weights: dict, what: str) -> None:

@@ -1,0 +1,186 @@
+"""Checkpoints: safe loading (no pickled code runs), a save order that survives a kill at any
+point, and the provenance record of runs and checkpoints."""
+
+import importlib.metadata
+import io
+import json
+import os
+import random
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _scripts import load_script, quick_args
+
+from sb3_lorasa import common
+from sb3_lorasa.analysis import load_actor
+from sb3_lorasa.common import ConfigError, find_checkpoint, load_checkpoint, save_checkpoint
+
+mappo = load_script("mappo_lora")
+
+
+class Payload:
+    """Unpickling this calls `open(marker, "w")`: a file that appears only if the payload ran."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return open, (str(self.marker), "w")
+
+
+def _plain_backbone() -> dict:
+    return {"actor": {"w": torch.zeros(2)}, "global_step": 7, "rng": common.rng_state()}
+
+
+@pytest.fixture(scope="module")
+def ps_run(tmp_path_factory) -> Path:
+    """A short phase-1 run of the MAPPO script on 3m."""
+    return mappo.main(quick_args(mappo, tmp_path_factory.mktemp("runs"), "3m", "ps", total_timesteps=400))
+
+
+def test_pickle_payload_control(tmp_path):
+    """The payload is real: an unsafe load runs it."""
+    marker = tmp_path / "ran"
+    torch.save({"x": Payload(marker)}, tmp_path / "file.pt")
+    torch.load(tmp_path / "file.pt", weights_only=False)
+    assert marker.exists()
+
+
+@pytest.mark.parametrize("where", ["adapters", "backbone"])
+@pytest.mark.parametrize("reader", ["load_checkpoint", "load_actor", "eval_only", "pretrained"])
+def test_crafted_checkpoint_is_refused_without_running_it(tmp_path, ps_run, where, reader):
+    folder = tmp_path / "crafted"
+    shutil.copytree(find_checkpoint(ps_run), folder)
+    marker = tmp_path / "payload_ran"
+    if where == "adapters":
+        torch.save({"fc1": {"lora_A": Payload(marker)}}, folder / common.ADAPTERS_FILE)
+    else:
+        backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+        backbone["global_step"] = Payload(marker)
+        torch.save(backbone, folder / common.BACKBONE_FILE)
+    calls = {
+        "load_checkpoint": lambda: load_checkpoint(folder),
+        "load_actor": lambda: load_actor(folder),
+        "eval_only": lambda: mappo.main(mappo.Args(eval_only=True, checkpoint=str(folder))),
+        "pretrained": lambda: mappo.main(
+            quick_args(mappo, tmp_path, "3m", "lora", total_timesteps=200, rank=2, pretrained=str(folder))
+        ),
+    }
+    with pytest.raises(ConfigError) as err:
+        calls[reader]()
+    message = str(err.value)
+    assert "\n" not in message and "refused" in message and f"{where}.pt" in message
+    assert not marker.exists()
+
+
+def test_checkpoints_load_as_weights_only(ps_run):
+    folder = find_checkpoint(ps_run)
+    backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+    assert backbone["global_step"] == 400
+    assert not (folder / common.ADAPTERS_FILE).exists()  # phase 1
+    assert load_checkpoint(ps_run)[2] is None  # the envs are read only on request (--resume)
+    assert load_checkpoint(ps_run, env_state=True)[2] is not None
+
+
+def _saved(obj) -> io.BytesIO:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    buffer.seek(0)
+    return buffer
+
+
+def test_rng_state_round_trips_as_plain_data():
+    state = common.rng_state()
+    expected = (torch.rand(3), np.random.rand(3), np.random.randn(), random.random())
+    common.set_rng_state(torch.load(_saved(state), weights_only=True))
+    got = (torch.rand(3), np.random.rand(3), np.random.randn(), random.random())
+    assert torch.equal(expected[0], got[0]) and np.array_equal(expected[1], got[1]) and expected[2:] == got[2:]
+
+
+def test_old_format_checkpoint_is_refused_for_others_but_resumable(tmp_path):
+    """Older versions pickled numpy's RNG state (an array) into backbone.pt."""
+    old = {**_plain_backbone(), "rng": {**common.rng_state(), "numpy": np.random.get_state()}}
+    save_checkpoint(tmp_path, 7, old, None, None)
+    with pytest.raises(ConfigError, match="older sb3-lorasa version"):
+        load_checkpoint(tmp_path)
+    backbone, _, _ = load_checkpoint(tmp_path, env_state=True)
+    common.set_rng_state(backbone["rng"])
+
+
+# ---- Save order ------------------------------------------------------------------------------
+class Killed(BaseException):
+    """Stands in for SIGKILL: nothing after it runs."""
+
+
+def _kill_after(monkeypatch, n_ops: int) -> None:
+    """Make the filesystem calls save_checkpoint uses die at the `n_ops`-th call."""
+    count = [0]
+
+    def dying(fn):
+        def wrapper(*args, **kwargs):
+            count[0] += 1
+            if count[0] == n_ops:
+                raise Killed
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    for module, name in [(os, "replace"), (shutil, "rmtree"), (shutil, "copytree"), (torch, "save")]:
+        monkeypatch.setattr(module, name, dying(getattr(module, name)))
+
+
+@pytest.mark.parametrize("second_step", [7, 9], ids=["same-step", "next-step"])
+def test_a_kill_during_save_leaves_a_complete_checkpoint(tmp_path, monkeypatch, second_step):
+    for n_ops in range(1, 12):
+        run_dir = tmp_path / f"kill_{n_ops}"
+        save_checkpoint(run_dir, 7, {**_plain_backbone(), "global_step": 7}, {"a": torch.ones(1)}, {"envs": 1})
+        with monkeypatch.context() as patch:
+            _kill_after(patch, n_ops)
+            try:
+                save_checkpoint(run_dir, second_step, {**_plain_backbone(), "global_step": -second_step}, None, None)
+            except Killed:
+                pass
+        backbone, adapters, env_state = load_checkpoint(run_dir, env_state=True)  # `latest` names a real folder
+        if backbone["global_step"] == 7:  # the old checkpoint, whole
+            assert adapters is not None and env_state == {"envs": 1}
+        else:  # the new one, whole
+            assert backbone["global_step"] == -second_step and adapters is None and env_state is None
+    assert backbone["global_step"] == -second_step  # the last try was not killed
+
+
+# ---- Provenance --------------------------------------------------------------------------------
+def test_runs_and_checkpoints_record_provenance(ps_run):
+    metadata = json.loads((ps_run / "metadata.json").read_text())
+    assert set(metadata) == {"flags", "versions", "git", "hardware"}
+    assert metadata["flags"]["env"] == "3m" and metadata["flags"]["num_steps"] == 50  # resolved flags
+    assert metadata["flags"]["learning_rate"] == mappo.COMBAT_DEFAULTS["learning_rate"]
+    packages = {"python", "torch", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "pettingzoo"}
+    assert packages | {"stable-baselines3", "numba"} == set(metadata["versions"])
+    assert metadata["versions"]["torch"] == torch.__version__
+    assert all(metadata["versions"].values())
+    assert set(metadata["git"]) == {"commit", "dirty"}
+    assert metadata["hardware"] == {"cpu_count": os.cpu_count(), "torch_threads": 1, "device": "cpu"}
+    backbone, _, _ = load_checkpoint(ps_run)
+    assert json.loads(json.dumps(backbone["metadata"])) == metadata
+
+
+def test_resume_and_pretrained_warn_about_other_versions(tmp_path, capsys):
+    run_dir = mappo.main(quick_args(mappo, tmp_path, "3m", "old", total_timesteps=200))
+    folder = find_checkpoint(run_dir)
+    backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+    backbone["metadata"]["versions"]["mujoco"] = "0.1"
+    torch.save(backbone, folder / common.BACKBONE_FILE)
+    capsys.readouterr()
+    mappo.main(replace(quick_args(mappo, tmp_path, "3m", "x", total_timesteps=400), resume=str(run_dir)))
+    mappo.main(quick_args(mappo, tmp_path, "3m", "lora", total_timesteps=200, rank=2, pretrained=str(folder)))
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    mujoco = importlib.metadata.version("mujoco")
+    assert warnings == [
+        f"warning: --resume {run_dir} was written with other versions: mujoco 0.1 -> {mujoco}",
+        f"warning: --pretrained {folder} was written with other versions: mujoco 0.1 -> {mujoco}",
+    ]
+    assert (run_dir / "metadata_resumed_at_200.json").exists()
