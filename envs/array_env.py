@@ -45,8 +45,10 @@ class ArrayEnv(gymnasium.Env):
     terminated: every live agent terminated (or none is left); truncated: any truncation otherwise.
     Info: the agents' infos merged into one dict, plus `episode = {"r", "l"}` at the episode end and
         `battle_won` if any agent reported it.
-    Illegal input (wrong shape, NaN/inf, a masked action) raises ValueError naming the agent. The env
-    checkers step unmasked random actions, so they pass only where every action is legal.
+    Illegal input (wrong shape, NaN/inf, a masked action) raises ValueError naming the agent. An env
+    that replaces masked-out actions itself (`illegal_action == "noop"`, as the combat env offers)
+    gets them passed through; wrong input still raises. The env checkers step unmasked random
+    actions, so they pass where every action is legal or where the env replaces illegal ones.
     Every reset() and step() returns fresh arrays, so callers (vec envs, replay buffers) may keep them.
     """
 
@@ -85,6 +87,8 @@ class ArrayEnv(gymnasium.Env):
             self._dead_mask = np.zeros(self.n_actions, dtype=np.float32)  # a dead agent may only no-op
             self._dead_mask[0] = 1.0
             self._dead_masks = np.tile(self._dead_mask, (self.n_agents, 1))
+            # With an env that replaces masked-out actions, validate against each agent's own actions only.
+            self._pass_masked = getattr(parallel_env, "illegal_action", "raise") == "noop"
             self._mask = self._mask_flat = np.zeros((0,), dtype=np.float32)  # set by every _observation()
         elif all(isinstance(s, spaces.Box) and len(s.shape) == 1 for s in act_spaces):
             self._act_dims = [s.shape[0] for s in act_spaces]
@@ -209,8 +213,8 @@ class ArrayEnv(gymnasium.Env):
                     mask[i] = 0.0
                     mask[i, : len(agent_mask)] = agent_mask
             out["action_mask"] = mask
-            self._mask = mask
-            self._mask_flat = mask.reshape(-1)  # a view: validation sees the array the caller got
+            self._mask = self._default_mask if self._pass_masked else mask
+            self._mask_flat = self._mask.reshape(-1)  # a view: validation sees the array the caller got
         return out
 
     def _agent_actions(self, action: np.ndarray) -> dict[str, Any]:

@@ -288,6 +288,42 @@ def test_combat_env_runs_with_masks():
             obs, _ = env.reset()
 
 
+def _masked_out_actions(obs: dict) -> np.ndarray:
+    """For every agent the first action its mask rules out."""
+    return np.array([int(np.flatnonzero(m == 0)[0]) for m in obs["action_mask"]])
+
+
+def test_masked_actions_pass_through_to_an_env_that_replaces_them():
+    from envs import make_env
+    from envs.combat import MAPS
+
+    noop, stop = ArrayEnv(make_env("3m", illegal_action="noop")), ArrayEnv(make_env("3m", illegal_action="noop"))
+    obs, _ = noop.reset(seed=0)
+    stop.reset(seed=0)
+    masked = _masked_out_actions(obs)  # no-op (0) for every live agent at the start
+    assert all(obs["action_mask"][i, a] == 0 for i, a in enumerate(masked))
+    for _ in range(3):  # the env replaces them by stop (1)
+        got, expected = noop.step(masked)[0], stop.step(np.ones(3, np.int64))[0]
+        for key in got:
+            np.testing.assert_array_equal(got[key], expected[key])
+    with pytest.raises(ValueError, match="agent_1: action 9 is not allowed"):
+        noop.step(np.array([1, 9, 1]))  # out of range is still wrong input
+    with pytest.raises(ValueError, match="agent_0: action 1.5 is not an integer"):
+        noop.step(np.array([1.5, 1, 1]))
+
+    strict = ArrayEnv(make_env("3m"))  # the default still raises
+    obs, _ = strict.reset(seed=0)
+    with pytest.raises(ValueError, match="agent_0: action 0 is not allowed by its action mask"):
+        strict.step(_masked_out_actions(obs))
+
+    for name in MAPS:
+        env = ArrayEnv(make_env(name, illegal_action="noop"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            check_env(env)
+            sb3_check_env(env)
+
+
 class OddTinyEnv(TinyEnv):
     """Legal but unusual entries: a's obs as a (2, 1) array, b's as a list; a's mask shorter than
     4, b without a mask, c's mask as a list."""
