@@ -28,6 +28,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import gymnasium
+import mujoco
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
@@ -271,8 +272,23 @@ class MaMuJoCoEnv(ParallelEnv):
         data = self._env.data
         self._sources = [getattr(data, f).reshape(-1) for f in self._fields] + [np.array([0.0, 1.0])]
 
+    def __getstate__(self) -> dict:
+        # gymnasium's MuJoCo envs pickle as their constructor arguments (EzPickle), which rebuilds
+        # them at the initial state with a fresh RNG: carry the simulation and the RNG along.
+        state = {k: v for k, v in self.__dict__.items() if k != "_sources"}
+        state["_physics"] = (self._env.data, self._env.np_random)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """A copied or unpickled env (deepcopy, `--resume`) continues exactly where the original was,
+        and its observations view the new MjData buffers."""
+        data, np_random = state.pop("_physics")
+        self.__dict__.update(state)
+        mujoco.mj_copyData(self._env.data, self._env.model, data)
+        self._env.np_random = np_random
+        self._refresh_sources()
+
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        self._refresh_sources()  # a copied env (deepcopy) has new MjData buffers
         self._state, info = self._env.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
         self._steps, self._return = 0, 0.0

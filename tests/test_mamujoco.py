@@ -141,6 +141,30 @@ def test_determinism_by_seed() -> None:
     assert not np.array_equal(a[0], c[0])
 
 
+@pytest.mark.parametrize("copy_env", ["pickle", "deepcopy"])
+def test_a_copied_env_continues_exactly(copy_env: str) -> None:
+    """What `--resume` relies on: a pickled env continues mid-episode, and later resets draw the same noise."""
+    import copy
+    import pickle
+
+    import cloudpickle
+
+    env, rng = mamujoco_env("walker3x2", max_episode_steps=15), np.random.default_rng(0)
+    env.reset(seed=3)
+    for _ in range(7):
+        env.step(random_actions(env, rng))
+    clone = pickle.loads(cloudpickle.dumps(env)) if copy_env == "pickle" else copy.deepcopy(env)
+    for _ in range(3):  # the rest of this episode, then two more (unseeded resets)
+        actions = random_actions(env, rng)
+        while env.agents:
+            got, expected = clone.step(actions), env.step(actions)
+            for a, b in zip(got, expected, strict=True):
+                np.testing.assert_equal(a, b)
+            actions = random_actions(env, rng)
+        np.testing.assert_equal(clone.reset(), env.reset())
+        np.testing.assert_array_equal(clone.state(), env.state())
+
+
 def test_registry() -> None:
     env = make_env("mamujoco:Hopper-3x1", agent_id=False)
     assert env.possible_agents == ["agent_0", "agent_1", "agent_2"]

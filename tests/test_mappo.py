@@ -79,12 +79,14 @@ def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
         assert set(entry) == {"lora_A", "lora_B", "alpha"}  # the adapter file holds only adapters
 
 
-def test_resume_equals_straight_run(tmp_path):
-    """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half)."""
+@pytest.mark.parametrize("env", [COMBAT, "walker3x2"])
+def test_resume_equals_straight_run(tmp_path, env):
+    """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half).
+    On MaMuJoCo the envs are restored mid-episode from envs.pkl."""
     common = dict(rank=4, switch_step=400)
-    straight = mappo.main(quick_args(tmp_path, COMBAT, "straight", total_timesteps=1600, **common))
-    first = mappo.main(quick_args(tmp_path, COMBAT, "halves", total_timesteps=800, **common))
-    resumed = mappo.main(replace(quick_args(tmp_path, COMBAT, "ignored", total_timesteps=1600), resume=str(first)))
+    straight = mappo.main(quick_args(tmp_path, env, "straight", total_timesteps=1600, **common))
+    first = mappo.main(quick_args(tmp_path, env, "halves", total_timesteps=800, **common))
+    resumed = mappo.main(replace(quick_args(tmp_path, env, "ignored", total_timesteps=1600), resume=str(first)))
     assert resumed == first
     a, a_adapters, _ = load_checkpoint(straight)
     b, b_adapters, _ = load_checkpoint(resumed)
