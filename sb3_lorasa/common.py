@@ -307,7 +307,7 @@ def save_checkpoint(
         os.replace(tmp, final)
         _atomic_write_text(root / LATEST_FILE, final.name)
     older = sorted(p for p in root.glob("step_*") if p != final)
-    for old in older[: max(len(older) - (keep - 1), 0)]:
+    for old in [*older[: max(len(older) - (keep - 1), 0)], *root.glob(".tmp_*")]:  # .tmp_*: saves cut short
         shutil.rmtree(old, ignore_errors=True)
     return final
 

@@ -7,13 +7,17 @@ import json
 import os
 import random
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from _scripts import load_script, quick_args
+from _scripts import ROOT, load_script, quick_args, read_csv
 
 from sb3_lorasa import common
 from sb3_lorasa.analysis import load_actor
@@ -149,6 +153,8 @@ def test_a_kill_during_save_leaves_a_complete_checkpoint(tmp_path, monkeypatch, 
             assert adapters is not None and env_state == {"envs": 1}
         else:  # the new one, whole
             assert backbone["global_step"] == -second_step and adapters is None and env_state is None
+        save_checkpoint(run_dir, 11, _plain_backbone(), None, None)  # the next save clears what a cut save left
+        assert not list((run_dir / "checkpoints").glob(".tmp_*"))
     assert backbone["global_step"] == -second_step  # the last try was not killed
 
 
@@ -184,3 +190,61 @@ def test_resume_and_pretrained_warn_about_other_versions(tmp_path, capsys):
         f"warning: --pretrained {folder} was written with other versions: mujoco 0.1 -> {mujoco}",
     ]
     assert (run_dir / "metadata_resumed_at_200.json").exists()
+
+
+# ---- SIGKILL fault injection ----------------------------------------------------------------------
+def _run_until_killed(args: list[str], checkpoints: Path, kill_when) -> None:
+    """Start the MAPPO script with `args` and SIGKILL it as soon as `kill_when(checkpoints)` holds."""
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / "algos" / "mappo_lora.py"), *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    try:
+        while process.poll() is None and not kill_when(checkpoints):
+            time.sleep(0.001)
+        process.kill()
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == -signal.SIGKILL, err.decode()[-2000:]
+
+
+def _latest_step(checkpoints: Path) -> int:
+    try:
+        return int((checkpoints / common.LATEST_FILE).read_text().strip().removeprefix("step_"))
+    except (OSError, ValueError):
+        return -1
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path):
+    """Killed during a save (a temporary checkpoint folder exists, best effort) and mid-iteration,
+    resumed each time: final weights and logged metrics equal a straight run's (about 30 s)."""
+    flags = dict(rank=4, switch_step=400, total_timesteps=1600)
+    straight = mappo.main(quick_args(mappo, tmp_path, "3m", "straight", **flags))
+    run_dir = tmp_path / "killed"
+    cli = ["--env", "3m", "--num-envs", "4", "--num-steps", "50", "--eval-interval", "0", "--eval-episodes", "1"]
+    cli += ["--rank", "4", "--switch-step", "400", "--total-timesteps", "1600", "--save-interval", "1"]
+    cli += ["--no-progress-bar", "--runs-dir", str(tmp_path), "--run-name", "killed"]
+    checkpoints = run_dir / "checkpoints"
+    saving = lambda c: _latest_step(c) >= 400 and any(c.glob(".tmp_*")) or _latest_step(c) >= 800  # noqa: E731
+    _run_until_killed(cli, checkpoints, saving)
+    resumed_at = _latest_step(checkpoints)
+    assert 400 <= resumed_at < 1600
+    _run_until_killed(["--resume", str(run_dir), "--no-progress-bar"], checkpoints, lambda c: _latest_step(c) > resumed_at)
+    mappo.main(replace(quick_args(mappo, tmp_path, "3m", "x", total_timesteps=1600), resume=str(run_dir)))
+
+    a, a_adapters, _ = load_checkpoint(straight)
+    b, b_adapters, _ = load_checkpoint(run_dir)
+    assert a["global_step"] == b["global_step"] == 1600
+    for part in ("actor", "critic"):
+        for key, value in a[part].items():
+            assert torch.equal(value, b[part][key]), (part, key)
+    for layer, entry in a_adapters.items():
+        assert torch.equal(entry["lora_B"], b_adapters[layer]["lora_B"]), layer
+    straight_rows = {row["time/total_timesteps"]: row for row in read_csv(straight)}
+    last_csv = max(run_dir.glob("progress_resumed_at_*.csv"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    resumed_rows = read_csv(run_dir, last_csv.name)
+    assert resumed_rows[-1]["time/total_timesteps"] == "1600"
+    for row in resumed_rows:
+        for key in ("losses/policy_loss", "losses/value_loss", "losses/approx_kl", "phase"):
+            assert row[key] == straight_rows[row["time/total_timesteps"]][key], (row["time/total_timesteps"], key)
