@@ -216,13 +216,14 @@ def _latest_step(checkpoints: Path) -> int:
 
 
 @pytest.mark.slow
-def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("env", ["3m", "walker3x2"])
+def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path, env):
     """Killed during a save (a temporary checkpoint folder exists, best effort) and mid-iteration,
-    resumed each time: final weights and logged metrics equal a straight run's (about 30 s)."""
+    resumed each time: final weights and logged metrics equal a straight run's (15-30 s each)."""
     flags = dict(rank=4, switch_step=400, total_timesteps=1600)
-    straight = mappo.main(quick_args(mappo, tmp_path, "3m", "straight", **flags))
+    straight = mappo.main(quick_args(mappo, tmp_path, env, "straight", **flags))
     run_dir = tmp_path / "killed"
-    cli = ["--env", "3m", "--num-envs", "4", "--num-steps", "50", "--eval-interval", "0", "--eval-episodes", "1"]
+    cli = ["--env", env, "--num-envs", "4", "--num-steps", "50", "--eval-interval", "0", "--eval-episodes", "1"]
     cli += ["--rank", "4", "--switch-step", "400", "--total-timesteps", "1600", "--save-interval", "1"]
     cli += ["--no-progress-bar", "--runs-dir", str(tmp_path), "--run-name", "killed"]
     checkpoints = run_dir / "checkpoints"
@@ -231,7 +232,7 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path):
     resumed_at = _latest_step(checkpoints)
     assert 400 <= resumed_at < 1600
     _run_until_killed(["--resume", str(run_dir), "--no-progress-bar"], checkpoints, lambda c: _latest_step(c) > resumed_at)
-    mappo.main(replace(quick_args(mappo, tmp_path, "3m", "x", total_timesteps=1600), resume=str(run_dir)))
+    mappo.main(replace(quick_args(mappo, tmp_path, env, "x", total_timesteps=1600), resume=str(run_dir)))
 
     a, a_adapters, _ = load_checkpoint(straight)
     b, b_adapters, _ = load_checkpoint(run_dir)
