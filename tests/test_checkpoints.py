@@ -196,7 +196,9 @@ def test_resume_and_pretrained_warn_about_other_versions(tmp_path, capsys):
 def _run_until_killed(args: list[str], checkpoints: Path, kill_when) -> None:
     """Start the MAPPO script with `args` and SIGKILL it as soon as `kill_when(checkpoints)` holds."""
     process = subprocess.Popen(
-        [sys.executable, str(ROOT / "algos" / "mappo_lora.py"), *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        [sys.executable, str(ROOT / "algos" / "mappo_lora.py"), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
     )
     try:
         while process.poll() is None and not kill_when(checkpoints):
@@ -231,7 +233,8 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path, env):
     _run_until_killed(cli, checkpoints, saving)
     resumed_at = _latest_step(checkpoints)
     assert 400 <= resumed_at < 1600
-    _run_until_killed(["--resume", str(run_dir), "--no-progress-bar"], checkpoints, lambda c: _latest_step(c) > resumed_at)
+    later = lambda c: _latest_step(c) > resumed_at  # noqa: E731  (killed mid-iteration, after one more save)
+    _run_until_killed(["--resume", str(run_dir), "--no-progress-bar"], checkpoints, later)
     mappo.main(replace(quick_args(mappo, tmp_path, env, "x", total_timesteps=1600), resume=str(run_dir)))
 
     a, a_adapters, _ = load_checkpoint(straight)
