@@ -22,6 +22,7 @@ from _scripts import ROOT, load_script, quick_args, read_csv
 from sb3_lorasa import common
 from sb3_lorasa.analysis import load_actor
 from sb3_lorasa.common import ConfigError, find_checkpoint, load_checkpoint, save_checkpoint
+from sb3_lorasa.policy import load_policy
 
 mappo = load_script("mappo_lora")
 
@@ -55,7 +56,7 @@ def test_pickle_payload_control(tmp_path):
 
 
 @pytest.mark.parametrize("where", ["adapters", "backbone"])
-@pytest.mark.parametrize("reader", ["load_checkpoint", "load_actor", "eval_only", "pretrained"])
+@pytest.mark.parametrize("reader", ["load_checkpoint", "load_actor", "load_policy", "eval_only", "pretrained"])
 def test_crafted_checkpoint_is_refused_without_running_it(tmp_path, ps_run, where, reader):
     folder = tmp_path / "crafted"
     shutil.copytree(find_checkpoint(ps_run), folder)
@@ -69,6 +70,7 @@ def test_crafted_checkpoint_is_refused_without_running_it(tmp_path, ps_run, wher
     calls = {
         "load_checkpoint": lambda: load_checkpoint(folder),
         "load_actor": lambda: load_actor(folder),
+        "load_policy": lambda: load_policy(folder),
         "eval_only": lambda: mappo.main(mappo.Args(eval_only=True, checkpoint=str(folder))),
         "pretrained": lambda: mappo.main(
             quick_args(mappo, tmp_path, "3m", "lora", total_timesteps=200, rank=2, pretrained=str(folder))
