@@ -49,8 +49,9 @@ from numba import njit
     GOAL_X,
     GOAL_Y,
     ALIVE,
+    SHOT_AT,  # for pictures: row of the unit that u fired at or healed in this agent step, -1 if none
     N_COLUMNS,
-) = range(34)
+) = range(35)
 
 # Orders. Agents give STOP, MOVE, ATTACK or HEAL every step; the built-in AI keeps ATTACK_MOVE.
 STOP, MOVE, ATTACK, HEAL, ATTACK_MOVE = range(5)
@@ -199,6 +200,7 @@ def _engage(units: np.ndarray, u: int, t: int, dt: float, shots: np.ndarray, n_s
 @njit(cache=True, inline="always")
 def _record_shot(units: np.ndarray, u: int, t: int, shots: np.ndarray, n_shots: int) -> int:
     units[u, COOLDOWN_LEFT] = units[u, COOLDOWN]
+    units[u, SHOT_AT] = t
     shots[n_shots, 0] = u
     shots[n_shots, 1] = t
     return n_shots + 1
@@ -211,6 +213,7 @@ def _heal_or_approach(units: np.ndarray, u: int, t: int, dt: float) -> None:
         if amount > 0.0:
             units[t, HP] += amount
             units[u, ENERGY] -= amount / HP_PER_ENERGY
+            units[u, SHOT_AT] = t
     else:
         _approach(units, u, t, dt)
 
@@ -442,6 +445,7 @@ def simulate(units: np.ndarray, n_allies: int, n_ticks: int, dt: float, width: f
     for e in range(n - n_allies):
         before[e] = units[n_allies + e, HP] + units[n_allies + e, SHIELD]
     was_alive = units[n_allies:, ALIVE].copy()
+    units[:, SHOT_AT] = -1.0
     shots = np.empty((n, 2), np.int64)
     for tick in range(n_ticks):
         # Units decide and move one after the other, and the team that goes first alternates;

@@ -61,6 +61,7 @@ at the end of an episode (win, loss, draw or time limit) every agent in that ste
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable, Literal
 
@@ -261,6 +262,8 @@ class CombatEnv(ParallelEnv):
         self._rng = np.random.default_rng()
         self._steps = 0
         self._return = 0.0
+        self._result = K.RUNNING  # outcome of the last step, for the picture's caption
+        self._view: tuple | None = None  # the picture's view of this episode (fit_view)
 
     # --- spaces -----------------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -294,6 +297,7 @@ class CombatEnv(ParallelEnv):
         units[:, K.ENERGY] = np.where(units[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
         units[:, K.ALIVE] = 1.0
         units[:, K.TARGET] = -1.0
+        units[:, K.SHOT_AT] = -1.0
         units[:, K.ORDER] = K.STOP
         enemies = units[self.n_allies:]
         enemies[:, K.ORDER] = K.ATTACK_MOVE
@@ -303,6 +307,8 @@ class CombatEnv(ParallelEnv):
         self._raw_orders.clear()
         self._steps = 0
         self._return = 0.0
+        self._result = K.RUNNING
+        self._view = None
         self._set_live(list(range(self.n_allies)))
         obs, masks = self._observe()
         infos = {agent: {"action_mask": masks[i]} for i, agent in enumerate(self.agents)}
@@ -322,6 +328,7 @@ class CombatEnv(ParallelEnv):
         reward *= self._reward_scale
         self._steps += 1
         self._return += reward
+        self._result = result
         obs, masks = self._observe()
 
         # The returned dicts cover the agents alive before this step (PettingZoo convention).
@@ -492,56 +499,143 @@ class CombatEnv(ParallelEnv):
 
     # --- rendering --------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
-        """An RGB frame (uint8, H x W x 3): allies blue, enemies red, inner colour by unit type,
-        health bar (green) and shield bar (cyan) above each live unit."""
+        """An RGB frame (uint8, H x W x 3) of the fight, zoomed to the units (see `render_frame`).
+
+        The view is fitted to the units at the first frame of an episode and only ever grows, so
+        the camera holds still; every frame of an episode has the same size."""
         if self.render_mode is None:
             return None
-        return render_frame(self._units, self.unit_types + self.enemy_unit_types, self.n_allies, ARENA_SIZE)
+        self._view = fit_view(self._units, self._view)
+        outcome = {K.WON: "won", K.LOST: "lost", K.DRAW: "draw"}.get(self._result, "")
+        if not outcome and self._steps >= self.episode_limit:
+            outcome = "time limit"
+        caption = f"{self.map_name}   step {self._steps}/{self.episode_limit}   return {self._return:.2f}"
+        return render_frame(
+            self._units, self.unit_types + self.enemy_unit_types, self.n_allies, self._view, caption, outcome
+        )
+
+    def __setstate__(self, state: dict) -> None:
+        """Envs pickled before the SHOT_AT column (an older `--resume`) get it, so the kernels,
+        which do not check bounds, never index past a row."""
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_result", K.RUNNING)
+        self.__dict__.setdefault("_view", None)
+        for name in ("_units", "_stats"):
+            table = getattr(self, name)
+            if table.shape[1] < K.N_COLUMNS:
+                pad = np.full((table.shape[0], K.N_COLUMNS - table.shape[1]), -1.0)
+                setattr(self, name, np.concatenate([table, pad], axis=1))
 
 
-# --- drawing (numpy only) -----------------------------------------------------------------------
-_TEAM_COLOURS = np.array([[40, 110, 230], [220, 60, 50]], np.uint8)
-_TYPE_COLOURS = {
-    "stalker": (250, 220, 70), "zealot": (250, 150, 40), "colossus": (170, 90, 230),
-    "marine": (90, 220, 90), "marauder": (30, 140, 60), "medivac": (255, 255, 255),
-}
+# --- drawing (Pillow, which imageio depends on) --------------------------------------------------
+_TEAM_COLOURS = ((40, 110, 230), (220, 60, 50))
+_SHOT_COLOURS = ((30, 80, 200), (200, 40, 30))
+_HEAL_COLOUR = (20, 170, 60)
+_TYPE_LETTERS = {"stalker": "S", "zealot": "Z", "colossus": "C", "marine": "M", "marauder": "R", "medivac": "V"}
+VIEW_MARGIN = 2.5  # arena units around the units' bounding box
+VIEW_MIN_WIDTH = 12.0
+FRAME_WIDTH = 640  # pixels; the height follows the view's aspect, 0.5 to 1 of the width
+CAPTION_HEIGHT = 26
 
 
-def _disc(frame: np.ndarray, cx: float, cy: float, r: float, colour: tuple | np.ndarray) -> None:
-    h, w, _ = frame.shape
-    x0, x1 = max(int(cx - r), 0), min(int(cx + r) + 2, w)
-    y0, y1 = max(int(cy - r), 0), min(int(cy + r) + 2, h)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
-    frame[y0:y1, x0:x1][inside] = colour
+def fit_view(units: np.ndarray, view: tuple | None = None, margin: float = VIEW_MARGIN) -> tuple:
+    """`(x0, y0, width, height)` in arena units: the live units' bounding box plus `margin`,
+    widened to an aspect between 1:2 and 1:1. A given `view` is only grown (keeping its aspect)
+    to take in units that left it, so the picture does not jump as units move and die."""
+    live = units[units[:, K.ALIVE] > 0][:, [K.X, K.Y]]
+    if live.size == 0:
+        return view if view is not None else (0.0, 0.0, ARENA_SIZE, ARENA_SIZE)
+    lo, hi = live.min(0) - margin, live.max(0) + margin
+    if view is not None:
+        lo = np.minimum(lo, [view[0], view[1]])
+        hi = np.maximum(hi, [view[0] + view[2], view[1] + view[3]])
+    size = hi - lo
+    aspect = view[3] / view[2] if view is not None else float(np.clip(size[1] / max(size[0], 1e-9), 0.5, 1.0))
+    width = max(size[0], size[1] / aspect, VIEW_MIN_WIDTH)
+    centre = 0.5 * (lo + hi)
+    return (float(centre[0] - 0.5 * width), float(centre[1] - 0.5 * width * aspect), float(width), float(width * aspect))
 
 
-def _bar(frame: np.ndarray, x0: float, y: float, width: float, frac: float, colour: tuple) -> None:
-    h, w, _ = frame.shape
-    xa, xb = max(int(x0), 0), min(int(x0 + width), w)
-    ya, yb = max(int(y), 0), min(int(y) + 2, h)
-    frame[ya:yb, xa:xb] = (60, 60, 60)
-    frame[ya:yb, xa:max(xa, min(int(x0 + width * frac), w))] = colour
+@functools.lru_cache(maxsize=8)
+def _font(size: int) -> Any:
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
 
 
 def render_frame(
-    units: np.ndarray, type_names: list[str], n_allies: int, arena: float, scale: int = 12
+    units: np.ndarray,
+    type_names: list[str],
+    n_allies: int,
+    view: tuple | None = None,
+    caption: str = "",
+    outcome: str = "",
+    width: int = FRAME_WIDTH,
 ) -> np.ndarray:
-    """Draw the unit table (see `_combat_kernels`) as an RGB frame, y axis pointing up."""
-    size = int(arena * scale)
-    frame = np.full((size, size, 3), 235, np.uint8)
-    for u in range(units.shape[0]):
-        if units[u, K.ALIVE] == 0.0:
-            continue
-        row = units[u]
-        cx, cy = row[K.X] * scale, size - row[K.Y] * scale
-        r = max(row[K.RADIUS] * scale, 3.0)
-        _disc(frame, cx, cy, r, _TEAM_COLOURS[int(u >= n_allies)])
-        _disc(frame, cx, cy, 0.5 * r, _TYPE_COLOURS[type_names[u]])
-        _bar(frame, cx - r, cy - r - 4, 2 * r, row[K.HP] / row[K.HP_MAX], (40, 200, 40))
-        if row[K.SHIELD_MAX] > 0:
-            _bar(frame, cx - r, cy - r - 7, 2 * r, row[K.SHIELD] / row[K.SHIELD_MAX], (40, 200, 230))
-    return frame
+    """Draw the unit table (see `_combat_kernels`) within `view` (`fit_view`; None: the whole arena)
+    as an RGB frame, y axis pointing up, with `caption` and `outcome` in a strip at the top.
+
+    Allies blue, enemies red, each with its type's letter (S stalker, Z zealot, C colossus, M marine,
+    R marauder, V medivac); above each unit its shield (cyan) and hp (green) bars; a line from
+    each unit to the unit it fired at in the last step (a green line ending in "+" for a heal);
+    grey crosses where units died."""
+    from PIL import Image, ImageDraw
+
+    x0, y0, view_w, view_h = view if view is not None else (0.0, 0.0, ARENA_SIZE, ARENA_SIZE)
+    scale = width / view_w
+    height = int(round(view_h * scale))
+    image = Image.new("RGB", (width, height + CAPTION_HEIGHT), (242, 242, 236))
+    draw = ImageDraw.Draw(image)
+
+    def pixel(u: int) -> tuple[float, float]:
+        return (units[u, K.X] - x0) * scale, CAPTION_HEIGHT + (y0 + view_h - units[u, K.Y]) * scale
+
+    grid = 2.0  # faint lines every 2 arena units, so movement shows against a still camera
+    for gx in np.arange(np.ceil(x0 / grid) * grid, x0 + view_w, grid):
+        draw.line([((gx - x0) * scale, CAPTION_HEIGHT), ((gx - x0) * scale, height + CAPTION_HEIGHT)], (225, 225, 218))
+    for gy in np.arange(np.ceil(y0 / grid) * grid, y0 + view_h, grid):
+        py = CAPTION_HEIGHT + (y0 + view_h - gy) * scale
+        draw.line([(0, py), (width, py)], (225, 225, 218))
+
+    radius = [max(units[u, K.RADIUS] * scale, 10.0) for u in range(units.shape[0])]
+    for u in np.flatnonzero(units[:, K.ALIVE] == 0):
+        cx, cy, r = *pixel(u), 0.5 * radius[u]
+        draw.line([(cx - r, cy - r), (cx + r, cy + r)], (150, 150, 150), 3)
+        draw.line([(cx - r, cy + r), (cx + r, cy - r)], (150, 150, 150), 3)
+    for u in np.flatnonzero(units[:, K.SHOT_AT] >= 0):
+        t = int(units[u, K.SHOT_AT])
+        (ax, ay), (tx, ty) = pixel(u), pixel(t)
+        if units[u, K.HEALER] > 0:
+            draw.line([(ax, ay), (tx, ty)], _HEAL_COLOUR, 3)
+            px, py, arm = tx + radius[t] + 6, ty - radius[t] - 6, 6
+            draw.line([(px - arm, py), (px + arm, py)], _HEAL_COLOUR, 4)
+            draw.line([(px, py - arm), (px, py + arm)], _HEAL_COLOUR, 4)
+        else:
+            draw.line([(ax, ay), (tx, ty)], _SHOT_COLOURS[int(u >= n_allies)], 3)
+            dx, dy = ax - tx, ay - ty
+            edge = radius[t] / max(np.hypot(dx, dy), 1e-9)  # the hit, on the target's rim
+            hx, hy = tx + dx * edge, ty + dy * edge
+            draw.ellipse([hx - 4, hy - 4, hx + 4, hy + 4], fill=(255, 200, 0))
+    for u in np.flatnonzero(units[:, K.ALIVE] > 0):
+        (cx, cy), r = pixel(u), radius[u]
+        draw.ellipse([cx - r, cy - r, cx + r, cy + r], fill=_TEAM_COLOURS[int(u >= n_allies)], outline=(20, 20, 20))
+        draw.text((cx, cy), _TYPE_LETTERS[type_names[u]], fill=(255, 255, 255), font=_font(int(1.1 * r) + 2), anchor="mm")
+        bar_w = max(2 * r, 28.0)
+        bx, by = cx - 0.5 * bar_w, cy - r - 9
+        bars = [(units[u, K.HP] / units[u, K.HP_MAX], (40, 180, 40))]
+        if units[u, K.SHIELD_MAX] > 0:
+            bars.append((units[u, K.SHIELD] / units[u, K.SHIELD_MAX], (30, 190, 230)))
+        for frac, colour in bars:
+            draw.rectangle([bx, by, bx + bar_w, by + 5], fill=(70, 70, 70), outline=(20, 20, 20))
+            if frac > 0:
+                draw.rectangle([bx + 1, by + 1, bx + 1 + (bar_w - 2) * frac, by + 4], fill=colour)
+            by -= 7
+
+    draw.rectangle([0, 0, width, CAPTION_HEIGHT - 1], fill=(35, 35, 40))
+    draw.text((8, CAPTION_HEIGHT // 2), caption, fill=(255, 255, 255), font=_font(15), anchor="lm")
+    colour = {"won": (90, 220, 90), "lost": (250, 90, 80)}.get(outcome, (220, 220, 220))
+    draw.text((width - 8, CAPTION_HEIGHT // 2), outcome, fill=colour, font=_font(15), anchor="rm")
+    return np.asarray(image)
 
 
 def write_gif(

@@ -289,7 +289,8 @@ def test_invariants_under_random_legal_play(map_name: str, seed: int, limit: int
         assert np.all((units[:, K.SHIELD] >= 0) & (units[:, K.SHIELD] <= units[:, K.SHIELD_MAX]))
         assert np.all((units[:, [K.X, K.Y]] >= 0) & (units[:, [K.X, K.Y]] <= 32))
         for u, row in dead_rows.items():  # dead units never act (nor heal, move or come back)
-            np.testing.assert_array_equal(units[u], row)
+            np.testing.assert_array_equal(units[u, : K.SHOT_AT], row[: K.SHOT_AT])  # SHOT_AT: the last column
+            assert units[u, K.SHOT_AT] in (row[K.SHOT_AT], -1.0)  # a shot of the step it died in, then none
         for u in np.flatnonzero(units[:, K.ALIVE] == 0):
             dead_rows.setdefault(int(u), units[u].copy())
             assert units[u, K.HP] == 0
@@ -615,7 +616,7 @@ def test_render_and_gif(tmp_path) -> None:
     env = combat_env("MMM", render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.shape == (384, 384, 3) and frame.dtype == np.uint8
+    assert frame.ndim == 3 and frame.shape[1] == 640 and frame.dtype == np.uint8
     colours = {tuple(c) for c in frame.reshape(-1, 3)[::7]}
     assert (40, 110, 230) in colours and (220, 60, 50) in colours  # both teams drawn
     assert combat_env("3m").render() is None
