@@ -552,8 +552,9 @@ def fit_view(units: np.ndarray, view: tuple | None = None, margin: float = VIEW_
     size = hi - lo
     aspect = view[3] / view[2] if view is not None else float(np.clip(size[1] / max(size[0], 1e-9), 0.5, 1.0))
     width = max(size[0], size[1] / aspect, VIEW_MIN_WIDTH)
+    height = width * aspect
     centre = 0.5 * (lo + hi)
-    return (float(centre[0] - 0.5 * width), float(centre[1] - 0.5 * width * aspect), float(width), float(width * aspect))
+    return float(centre[0] - 0.5 * width), float(centre[1] - 0.5 * height), float(width), float(height)
 
 
 @functools.lru_cache(maxsize=8)
@@ -619,7 +620,8 @@ def render_frame(
     for u in np.flatnonzero(units[:, K.ALIVE] > 0):
         (cx, cy), r = pixel(u), radius[u]
         draw.ellipse([cx - r, cy - r, cx + r, cy + r], fill=_TEAM_COLOURS[int(u >= n_allies)], outline=(20, 20, 20))
-        draw.text((cx, cy), _TYPE_LETTERS[type_names[u]], fill=(255, 255, 255), font=_font(int(1.1 * r) + 2), anchor="mm")
+        letter = _TYPE_LETTERS[type_names[u]]
+        draw.text((cx, cy), letter, fill=(255, 255, 255), font=_font(int(1.1 * r) + 2), anchor="mm")
         bar_w = max(2 * r, 28.0)
         bx, by = cx - 0.5 * bar_w, cy - r - 9
         bars = [(units[u, K.HP] / units[u, K.HP_MAX], (40, 180, 40))]

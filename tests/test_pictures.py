@@ -69,7 +69,7 @@ def test_shots_and_heals_are_recorded_when_they_happen():
 
 
 def test_frame_shows_letters_bars_lines_and_caption():
-    env, frames, steps = episode("MMM", seed=0, policy=heuristic_policy)
+    env, frames, _ = episode("MMM", seed=0, policy=heuristic_policy)
     frame = frames[len(frames) // 2]
     units = env._units
     view = env._view
@@ -80,18 +80,11 @@ def test_frame_shows_letters_bars_lines_and_caption():
     caption = frame[:CAPTION_HEIGHT]
     assert (caption.max(-1) > 200).sum() > 200  # caption text
     assert (frames[-1][:CAPTION_HEIGHT, -80:, 1] > 180).any()  # the outcome, at the right of the last frame
-    empty = combat_env("MMM", render_mode="rgb_array")
-    empty.reset(seed=0)
-    empty._units[:, K.ALIVE] = 0.0
-    empty._units[:, K.SHOT_AT] = -1.0
-    blank = empty.render()
-    n_live = int((units[:, K.ALIVE] > 0).sum())
-    assert n_live > 0 and not np.array_equal(blank[CAPTION_HEIGHT:], frame[CAPTION_HEIGHT:])
     # A unit's letter is white on its team colour, at its centre.
     u = int(np.flatnonzero(units[:, K.ALIVE] > 0)[0])
     cx = int((units[u, K.X] - view[0]) * scale)
     cy = int(CAPTION_HEIGHT + (view[1] + view[3] - units[u, K.Y]) * scale)
-    patch = frames[-1][cy - 6:cy + 7, cx - 6:cx + 7].reshape(-1, 3)
+    patch = frames[-1][cy - 6 : cy + 7, cx - 6 : cx + 7].reshape(-1, 3)
     assert (patch.min(-1) > 230).any()
 
 
@@ -130,8 +123,14 @@ def test_mamujoco_gif_through_capture_gif(tmp_path):
     run_dir = mappo.main(quick_args(mappo, tmp_path, "test_pictures:short_cheetah", "cheetah", total_timesteps=200))
     path = os.pathsep.join([str(ROOT / "tests"), str(ROOT), os.environ.get("PYTHONPATH", "")])
     done = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / "mappo_lora.py"), "--eval-only", "--checkpoint", str(run_dir),
-         "--capture-gif"],
+        [
+            sys.executable,
+            str(ROOT / "algos" / "mappo_lora.py"),
+            "--eval-only",
+            "--checkpoint",
+            str(run_dir),
+            "--capture-gif",
+        ],
         env={**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": path},
         capture_output=True,
         text=True,

@@ -65,7 +65,7 @@ def test_same_actions_and_returns_as_eval_only(lora_run, capsys):
     expected = evaluate(actor, recording, EnvSpec.of(env), episodes=2, seed=5)
     actions, returns = play(policy, env, episodes=2, seed=5)
     assert len(actions) == len(recording.actions)
-    for ours, theirs in zip(actions, recording.actions):
+    for ours, theirs in zip(actions, recording.actions, strict=True):
         np.testing.assert_array_equal(ours, theirs)
     assert np.mean(returns) == expected["episodic_return"]
 
