@@ -212,8 +212,9 @@ class Args:
 
 # MaMuJoCo: 4 minibatches, not the paper's 1. With our 2000-step rollouts (the paper's are 16-32x
 # larger), 1 minibatch gives 5 Adam steps per update, and PPO's KL per update stays near 0.005.
-# Measured side by side (MAPPO PS, greedy eval, seeds 1 / 2): halfcheetah2x3 at 300k steps 1936 /
-# 1930 with 4 minibatches, 212 / 654 with 1 (KL per update 0.010 vs 0.005; 1.2x the time per step).
+# Measured side by side at the default 1M steps (MAPPO PS, greedy eval, seeds 1 / 2): halfcheetah2x3
+# 4371 / 4669 with 4 minibatches, 1585 / 1358 with 1; walker3x2 1096 / 957 vs 449 / 492 (KL per
+# update 0.010 vs 0.005; 1.2x the time per env step). Ant and Humanoid were not compared.
 MAMUJOCO_DEFAULTS = dict(
     total_timesteps=1_000_000,
     num_steps=250,
