@@ -177,6 +177,13 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert all(torch.isfinite(v).all() for v in backbone["actor"].values())
 
 
+def train_with_defaults(tmp_path: Path, env: str, total_timesteps: int) -> list[dict]:
+    """A seed-1 MAPPO PS run with the script's defaults, evaluated (10 greedy episodes) at the end."""
+    args = mappo.Args(env=env, seed=1, total_timesteps=total_timesteps, eval_interval=0, progress_bar=False,
+                      runs_dir=str(tmp_path), run_name=f"learn-{env}")
+    return read_csv(mappo.main(args))
+
+
 @pytest.mark.slow
 def test_ps_learns_2s3z(tmp_path):
     """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 5 minutes
@@ -186,18 +193,7 @@ def test_ps_learns_2s3z(tmp_path):
     3m learns more slowly here: PS measured 0.6 at 500k (seed 1), below SMAC, where MAPPO solves
     3m within 500k steps; issue 11 tracks it.
     """
-    args = mappo.Args(
-        env="2s3z",
-        seed=1,
-        total_timesteps=300_000,
-        eval_interval=0,
-        eval_episodes=10,
-        progress_bar=False,
-        runs_dir=str(tmp_path),
-        run_name="learn-2s3z",
-    )
-    rows = read_csv(mappo.main(args))
-    assert last(rows, "eval/win_rate") >= 0.8
+    assert last(train_with_defaults(tmp_path, "2s3z", 300_000), "eval/win_rate") >= 0.8
 
 
 @pytest.mark.slow
@@ -207,15 +203,4 @@ def test_ps_learns_halfcheetah2x3(tmp_path):
     paper's sigmoid std peaked at 177 by 300k steps, and 1 minibatch per epoch (the default before
     4) reached 212 / 654, so this catches a regression of the continuous-action path.
     """
-    args = mappo.Args(
-        env="halfcheetah2x3",
-        seed=1,
-        total_timesteps=300_000,
-        eval_interval=0,
-        eval_episodes=10,
-        progress_bar=False,
-        runs_dir=str(tmp_path),
-        run_name="learn-halfcheetah",
-    )
-    rows = read_csv(mappo.main(args))
-    assert last(rows, "eval/episodic_return") >= 500
+    assert last(train_with_defaults(tmp_path, "halfcheetah2x3", 300_000), "eval/episodic_return") >= 500
