@@ -186,7 +186,7 @@ def train_with_defaults(tmp_path: Path, env: str, total_timesteps: int) -> list[
 
 @pytest.mark.slow
 def test_ps_learns_2s3z(tmp_path):
-    """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 5 minutes
+    """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 3 minutes
     on one core). Measured with seed 1 on the combat env with SC2's targeting: 0.7 at 200k, 1.0
     from 250k on (10 episodes per evaluation).
 
@@ -199,7 +199,7 @@ def test_ps_learns_2s3z(tmp_path):
 @pytest.mark.slow
 def test_ps_learns_halfcheetah2x3(tmp_path):
     """PS reaches a greedy return of at least 500 on halfcheetah2x3 within 300k env steps (about
-    5 minutes on one core). Measured with seed 1: 1936 at 300k (seed 2: 1930). The head before the
+    2 minutes on one core). Measured with seed 1: 1936 at 300k (seed 2: 1930). The head before the
     paper's sigmoid std peaked at 177 by 300k steps, and 1 minibatch per epoch (the default before
     4) reached 212 / 654, so this catches a regression of the continuous-action path.
     """
