@@ -216,9 +216,8 @@ def plot(opts: argparse.Namespace, path: Path) -> None:
                 curves = [c for c in curves if c]
                 if not curves:
                     continue
-                length = min(len(c) for c in curves)  # the steps all seeds have reached
-                steps = np.array([row["step"] for row in curves[0][:length]])
-                values = np.array([[row[metric(env)] for row in c[:length]] for c in curves])
+                steps = sorted(set.intersection(*({row["step"] for row in c} for c in curves)))  # all seeds have
+                values = np.array([[row[metric(env)] for row in c if row["step"] in steps] for c in curves])
                 mean, std = values.mean(0), values.std(0)
                 label = f"{algo} {method}" if len(opts.algos) > 1 else method
                 (line,) = ax.plot(steps, mean, label=f"{label} (n={len(curves)})")
