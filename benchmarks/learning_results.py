@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import functools
-import importlib.util
 import shlex
 import shutil
 import subprocess
@@ -40,6 +38,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from _scripts import load_script  # noqa: E402  (the scripts are files, not an installed package)
 
 import envs  # noqa: E402  (after the path set-up, for a source checkout)
 from sb3_lorasa.common import find_checkpoint  # noqa: E402
@@ -60,19 +61,9 @@ def budget_of(env: str, total_timesteps: int | None) -> int:
     return total_timesteps or DEFAULT_BUDGET[envs.is_mamujoco(env)]
 
 
-@functools.cache
-def load_script(algo: str):
-    """`algos/<algo>_lora.py` as a module (a file, not an installed package)."""
-    spec = importlib.util.spec_from_file_location(f"{algo}_lora", ROOT / "algos" / f"{algo}_lora.py")
-    script = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = script  # its dataclasses look their module up
-    spec.loader.exec_module(script)
-    return script
-
-
 def switch_step(algo: str, env: str, budget: int) -> int:
     """The training script's default switch step."""
-    return load_script(algo).default_switch_step(env, budget)
+    return load_script(f"{algo}_lora").default_switch_step(env, budget)
 
 
 def run_dir(runs_dir: Path, algo: str, env: str, method: str, seed: int, budget: int) -> Path:
