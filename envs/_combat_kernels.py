@@ -218,17 +218,6 @@ def _heal_or_approach(units: np.ndarray, u: int, t: int, dt: float) -> None:
         _approach(units, u, t, dt)
 
 
-@njit(cache=True)
-def _nearest_in_weapon_range(units: np.ndarray, u: int) -> int:
-    best, best_dist = -1, np.inf
-    for v in range(units.shape[0]):
-        if _can_target(units, u, v) and _in_weapon_range(units, u, v):
-            d = _distance(units, u, v)
-            if d < best_dist:
-                best, best_dist = v, d
-    return best
-
-
 @njit(cache=True, inline="always")
 def _is_attacking(units: np.ndarray, v: int, u: int) -> bool:
     """Is unit v attacking unit u: targeting it (attack, attack-move or idle auto-attack; moving
@@ -329,14 +318,15 @@ def _act(units: np.ndarray, u: int, dt: float, shots: np.ndarray, n_shots: int) 
             return _engage(units, u, t, dt, shots, n_shots)
         _move_toward(units, u, units[u, GOAL_X], units[u, GOAL_Y], 0.0, dt)
         return n_shots
-    # STOP: hold position and, when the weapon is ready, shoot the acquired target if it is still
-    # in range, else the nearest enemy in range.
+    # STOP (idle): SC2's idle units acquire like attack-moving ones (attackers first, then the
+    # closest within scan range, kept while in weapon range) and walk in to fire; with nobody in
+    # scan range they stand still.
     t = int(units[u, TARGET])
     if t < 0 or not _can_target(units, u, t) or not _in_weapon_range(units, u, t):
-        t = _nearest_in_weapon_range(units, u)
+        t = _acquire(units, u)
         units[u, TARGET] = t
-    if t >= 0 and units[u, COOLDOWN_LEFT] <= 0.0:
-        return _record_shot(units, u, t, shots, n_shots)
+    if t >= 0:
+        return _engage(units, u, t, dt, shots, n_shots)
     return n_shots
 
 

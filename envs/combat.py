@@ -44,10 +44,12 @@ Timing, chosen so that neither side is favoured by the simulation itself:
   that tick still fires and the order of acting never gives a team the first volley;
 - a unit that walks into weapon range fires in the same tick if its weapon is ready;
 - allies get new orders only every 8 ticks (one agent step, as in SMAC) and keep carrying them out
-  in between: an attack order walks into range and fires every time the weapon is ready, a move
-  heads 2 units away, and an ally whose target died, or that was told to stop, holds position
-  and shoots the nearest enemy in weapon range. The enemy re-decides every tick: that is SC2's
-  built-in AI, which reacts every game loop.
+  in between: an attack order walks into range and fires every time the weapon is ready, and a
+  move heads 2 units away. An ally that was told to stop, whose target died or whose move ended
+  is idle, and an idle SC2 unit is not on hold position: it acquires targets by the enemy's rules
+  (within scan range, attackers first, then the closest, kept while in weapon range) and walks
+  in to fire, and with nobody in scan range it stands still. The enemy re-decides every tick:
+  that is SC2's built-in AI, which reacts every game loop.
 - A learner's attack action needs the target within SMAC's shooting range (6, centre to centre,
   7 for the colossus). Scripted teams (`heuristic_policy`, `focus_fire_policy`) instead give
   SMAC's raw attack-unit order through the privileged `CombatEnv.attack_unit`, which any distance

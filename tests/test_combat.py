@@ -442,6 +442,26 @@ def test_enemy_target_sticks_until_it_dies_or_leaves_weapon_range() -> None:
     assert enemy_tick(units) == 1
 
 
+def test_idle_ally_acquires_within_scan_range_and_walks_in() -> None:
+    """A stopped (idle) ally behaves as an SC2 idle unit: it acquires within its scan range and
+    walks into weapon range to fire, and stands still while nobody is in scan range."""
+    env, units = skirmish(1)
+    units[1, K.ORDER] = K.STOP  # the enemy stands still
+    units[0, K.ORDER], units[0, K.TARGET] = K.STOP, -1
+    place(units, 0, 6.0)  # beyond the marine's scan range (5.5)
+    before = units[0, [K.X, K.Y]].copy()
+    K._act(units, 0, 1 / 22.4, np.empty((2, 2), np.int64), 0)
+    assert units[0, K.TARGET] == -1 and (units[0, [K.X, K.Y]] == before).all()
+    place(units, 0, 5.3)  # inside scan range, outside weapon range (5)
+    shots = np.empty((2, 2), np.int64)
+    n_shots, ticks = 0, 0
+    while n_shots == 0:
+        n_shots = K._act(units, 0, 1 / 22.4, shots, 0)
+        ticks += 1
+    assert units[0, K.TARGET] == 1 and ticks == 3  # walked 0.3 in at 0.14 per tick, then fired
+    assert units[0, K.X] > before[0] and tuple(shots[0]) == (0, 1)
+
+
 def test_shots_of_a_tick_land_together() -> None:
     """Two marines in range of each other with 6 hp left: each shot kills, and both fire (a draw)
     whichever team acts first in the tick (allies in tick 0, the enemy in tick 1)."""
