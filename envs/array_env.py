@@ -19,6 +19,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
+from envs._checks import as_int, describe
+
 _NO_INFO: dict = {}  # stands in for a missing agent info (never written to)
 _MISSING = object()
 
@@ -45,10 +47,13 @@ class ArrayEnv(gymnasium.Env):
     terminated: every live agent terminated (or none is left); truncated: any truncation otherwise.
     Info: the agents' infos merged into one dict, plus `episode = {"r", "l"}` at the episode end and
         `battle_won` if any agent reported it.
-    Illegal input (wrong shape, NaN/inf, a masked action) raises ValueError naming the agent. An env
-    that replaces masked-out actions itself (`illegal_action == "noop"`, as the combat env offers)
-    gets them passed through; wrong input still raises. The env checkers step unmasked random
-    actions, so they pass where every action is legal or where the env replaces illegal ones.
+    Illegal input raises a one-line ValueError: about the whole array for a wrong shape (or a
+    continuous action that is not real numbers), else naming the first live agent at fault: a
+    discrete action that is not an integer (NaN, 1.5, 1j, "1"; bools count as 0 and 1) or is
+    masked out, a continuous one with NaN/inf. An env that replaces masked-out actions itself
+    (`illegal_action == "noop"`, as the combat env offers) gets them passed through; wrong input
+    still raises. The env checkers step unmasked random actions, so they pass where every action
+    is legal or where the env replaces illegal ones.
     Every reset() and step() returns fresh arrays, so callers (vec envs, replay buffers) may keep them.
     """
 
@@ -219,30 +224,36 @@ class ArrayEnv(gymnasium.Env):
 
     def _agent_actions(self, action: np.ndarray) -> dict[str, Any]:
         """Validate the array action and split it into the live agents' actions."""
-        action = np.asarray(action)
+        try:
+            action = np.asarray(action)
+        except (TypeError, ValueError):  # e.g. a ragged list
+            raise ValueError(f"action {describe(action)} is not an array") from None
         if self.discrete:
             if action.shape != (self.n_agents,):
                 raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents},): one int per agent")
             actions = self._legal_actions(action)
             if actions is not None:
                 return actions
+            if action.dtype.kind == "b":  # bools are 0 and 1, as gymnasium's MultiDiscrete takes them
+                action = action.astype(np.int64)
             actions = {}  # something is wrong (or an unusual dtype): check agent by agent
             for i in self._live:
-                agent, a = self.agents[i], action[i]
-                if not np.isfinite(a) or a != int(a):
-                    raise ValueError(f"{agent}: action {a} is not an integer")
-                a = int(a)
+                agent, a = self.agents[i], as_int(action[i], floats=True)
+                if a is None:  # NaN, 1.5, True, 1j, "1", None, ...
+                    raise ValueError(f"{agent}: action {describe(action[i])} is not an integer")
                 if not 0 <= a < self.n_actions or self._mask[i, a] == 0:
                     raise ValueError(f"{agent}: action {a} is not allowed by its action mask")
                 actions[agent] = a
             return actions
         if action.shape != (self.n_agents, self.act_dim):
             raise ValueError(f"action has shape {action.shape}, expected ({self.n_agents}, {self.act_dim})")
+        if action.dtype.kind not in "iuf":  # bool, complex, str, object, ...
+            raise ValueError(f"action has dtype {action.dtype}, expected real numbers")
         actions = {agent: action[key] for agent, key in self._live_actions}
         if not np.isfinite(action).all():  # NaN in padding or in dead agents' rows is fine
             for agent, a in actions.items():
                 if not np.isfinite(a).all():
-                    raise ValueError(f"{agent}: action contains NaN or inf: {a}")
+                    raise ValueError(f"{agent}: action contains NaN or inf: {describe(a)}")
         return actions
 
     def _legal_actions(self, action: np.ndarray) -> dict[str, int] | None:

@@ -64,6 +64,7 @@ at the end of an episode (win, loss, draw or time limit) every agent in that ste
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Literal
 
@@ -72,6 +73,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from envs import _combat_kernels as K
+from envs._checks import as_int, describe
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,8 @@ REWARD_DEATH = 10.0
 REWARD_WIN = 200.0
 MAX_EPISODE_RETURN = 20.0
 _STOP = 1  # the stop action (always legal for a live agent)
+# Python's and numpy's integer types (not bool): actions that need no closer look
+_INT_TYPES = frozenset({int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64})
 
 
 def _expand(counts: tuple[tuple[str, int], ...] | dict[str, int], side: str) -> list[str]:
@@ -194,8 +198,9 @@ class CombatEnv(ParallelEnv):
     no-op (0), and steps on. "noop" is meant for learners that ignore the masks, such as plain SB3 PPO
     through SuperSuit (with `black_death_v3`, which keeps the agent set fixed); the policy then
     learns that such actions do nothing. Input that is wrong rather than merely masked out
-    still raises in both modes: unknown agents, non-integer or out-of-range actions, and a
-    missing action for a live agent."""
+    still raises in both modes: unknown agents, actions that are not Python or numpy ints (a
+    float or a bool is not one) or are out of range, and a missing action for a live agent.
+    A rejected step changes nothing."""
 
     metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
 
@@ -426,17 +431,19 @@ class CombatEnv(ParallelEnv):
 
     def _parse_actions(self, actions: dict[str, int]) -> np.ndarray:
         """Actions of all agents as an int64 array (dead agents: no-op); raise on illegal input
-        (with illegal_action="noop": replace masked-out actions, raise on the rest)."""
+        (with illegal_action="noop": replace masked-out actions, raise on the rest). Nothing is
+        changed before the input is known to be good, so a rejected step leaves the env as it was."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict of agent -> int, got {describe(actions)}")
         if actions.keys() - self.agents:
             for agent, action in actions.items():
                 if agent not in self._index:
-                    raise ValueError(f"action {action!r} for unknown agent {agent!r}")
-                if agent not in self.agents and action != 0 and not self._replace_illegal:
-                    raise ValueError(f"action {action!r} for agent {agent!r}: the agent is dead, only no-op (0) is legal")
-        try:
-            acts = np.array([actions.get(agent, 0) for agent in self.possible_agents], dtype=np.int64)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions must be integers, got {actions!r}") from None
+                    raise ValueError(f"action {describe(action)} for unknown agent {describe(agent)}")
+        values = [actions.get(agent, 0) for agent in self.possible_agents]
+        n_actions = self.n_actions
+        if not all(type(a) in _INT_TYPES and 0 <= a < n_actions for a in values):  # rarely: check one by one
+            values = [self._int_action(agent, a) for agent, a in zip(self.possible_agents, values, strict=True)]
+        acts = np.array(values, dtype=np.int64)
         masks = self._masks
         if self._raw_orders:  # scripted teams only (attack_unit): those orders ignore the range
             masks = masks.copy()
@@ -449,8 +456,8 @@ class CombatEnv(ParallelEnv):
             agent, action = self.possible_agents[bad], acts[bad]
             if agent in self.agents and agent not in actions:
                 reason = "no action given for a live agent"
-            elif not 0 <= action < self.n_actions:
-                reason = f"out of range 0..{self.n_actions - 1}"
+            elif masks[bad, 0]:
+                reason = "the agent is dead, only no-op (0) is legal"
             elif action == 0:
                 reason = "no-op is only legal for dead agents"
             else:
@@ -458,16 +465,23 @@ class CombatEnv(ParallelEnv):
             raise ValueError(f"action {action} for agent {agent!r}: {reason}")
         return acts
 
+    def _int_action(self, agent: str, action: Any) -> int:
+        """One agent's action as an int in range, else ValueError (in both illegal_action modes)."""
+        value = as_int(action)
+        if value is None:
+            raise ValueError(f"action {describe(action)} for agent {agent!r}: not an integer")
+        if not 0 <= value < self.n_actions:
+            raise ValueError(f"action {value} for agent {agent!r}: out of range 0..{self.n_actions - 1}")
+        return value
+
     def _replace_masked(self, acts: np.ndarray, actions: dict[str, int], masks: np.ndarray) -> int:
         """illegal_action="noop": in place, a masked-out action becomes stop (live agent) or no-op
-        (dead agent). Returns the first agent whose input is wrong beyond the masks (out of range,
-        or a live agent without an action; acts is then half done), -1 if none."""
-        n_actions = self.n_actions
+        (dead agent). Returns the first live agent without an action (acts is then half done), -1
+        if none."""
         for i, agent in enumerate(self.possible_agents):
-            action = acts[i]
-            if not 0 <= action < n_actions or (masks[i, 0] == 0 and agent not in actions):
-                return i
-            if masks[i, action] == 0:
+            if masks[i, acts[i]] == 0:
+                if masks[i, 0] == 0 and agent not in actions:
+                    return i
                 acts[i] = 0 if masks[i, 0] else _STOP
         return -1
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Mapping
 from types import SimpleNamespace
 from typing import Any
 
@@ -34,6 +35,8 @@ from gymnasium.wrappers import TimeLimit
 from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
 from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs, get_parts_and_edges
 from pettingzoo.utils.env import ParallelEnv
+
+from envs._checks import describe
 
 # name -> (gymnasium-robotics scenario, agent_conf); walker3x2 is built from a custom factorisation.
 SCENARIOS: dict[str, tuple[str, str]] = {
@@ -296,33 +299,48 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def _global_action(self, actions: dict[str, Any]) -> np.ndarray:
         """Agents' actions -> the single-agent action; ValueError naming the agent on bad input."""
-        try:
-            parts = [actions[agent] for agent in self.possible_agents]
+        # The common input (a dict with one float array of the right shape per agent) is joined at
+        # once. One dot product is the cheapest finiteness test; it also overflows for finite
+        # |a| > 1e154, so a non-finite result only triggers the exact per-agent check.
+        agents, sizes = self.possible_agents, self._act_sizes
+        common = type(actions) is dict and len(actions) == len(agents)
+        parts = [actions.get(agent) for agent in agents] if common else ()
+        if parts and all(
+            type(a) is np.ndarray and a.dtype.kind == "f" and a.shape == (n,) for a, n in zip(parts, sizes, strict=True)
+        ):
             flat = np.concatenate(parts, dtype=np.float64)  # float64 like gymnasium-robotics: same ctrl cost
-            sizes = list(map(len, parts))
-        except (KeyError, ValueError, TypeError):
-            self._check_actions(actions)
-            raise
-        # Per-agent lengths plus a 1-D total rule out every wrong shape (a 2-D part fails the concat).
-        # One dot product is the cheapest finiteness test; it also overflows for finite |a| > 1e154,
-        # so a non-finite result only triggers the exact per-agent check.
-        if sizes != self._act_sizes or flat.shape != (self._n_act,) or not math.isfinite(flat.dot(flat)):
-            self._check_actions(actions)
+            if not math.isfinite(flat.dot(flat)):
+                flat = np.concatenate(self._checked_actions(actions))
+        else:  # lists, int arrays, wrong input
+            flat = np.concatenate(self._checked_actions(actions))
         return flat if self._act_order is None else flat[self._act_order]
 
-    def _check_actions(self, actions: dict[str, Any]) -> None:
-        """Raise ValueError naming the first agent whose action is missing, misshapen or not finite."""
-        for agent, size in zip(self.possible_agents, self._act_sizes):
+    def _checked_actions(self, actions: dict[str, Any]) -> list[np.ndarray]:
+        """The agents' actions as float64 arrays; ValueError naming the first agent whose action is
+        missing, not numeric, misshapen or not finite, or an unknown agent."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict of agent -> action array, got {describe(actions)}")
+        for agent in actions:
+            if agent not in self.action_spaces:
+                known = ", ".join(self.possible_agents)
+                raise ValueError(f"action for unknown agent {describe(agent)}; agents are {known}")
+        parts = []
+        for agent, size in zip(self.possible_agents, self._act_sizes, strict=True):
             if agent not in actions:
                 raise ValueError(f"{agent}: no action given")
             try:
-                action = np.asarray(actions[agent], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"{agent}: action {actions[agent]!r} is not numeric") from None
+                action = np.asarray(actions[agent])
+            except (TypeError, ValueError):  # e.g. a ragged list
+                action = None
+            if action is None or action.dtype.kind not in "iuf":  # bool, complex, str, object, ...
+                raise ValueError(f"{agent}: action {describe(actions[agent])} is not numeric")
             if action.shape != (size,):
                 raise ValueError(f"{agent}: action has shape {action.shape}, expected ({size},)")
+            action = action.astype(np.float64)
             if not np.isfinite(action).all():
-                raise ValueError(f"{agent}: action contains NaN or inf: {action}")
+                raise ValueError(f"{agent}: action contains NaN or inf: {describe(action)}")
+            parts.append(action)
+        return parts
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
