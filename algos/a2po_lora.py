@@ -101,6 +101,7 @@ from sb3_lorasa.common import (
     make_vec_env,
     rng_state,
     run_metadata,
+    sample_actions,
     save_checkpoint,
     set_rng_state,
     to_env_actions,
@@ -470,19 +471,25 @@ def from_chunks(array: np.ndarray, num_envs: int) -> np.ndarray:
     return np.swapaxes(array, 0, 1).reshape(n_chunks // num_envs * L, num_envs, *array.shape[3:])
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def rollout_log_probs(
-    actor: RecurrentActor, buffer: MultiAgentRolloutBuffer, chunk_len: int, discrete: bool, device: torch.device
+    actor: RecurrentActor,
+    buffer: MultiAgentRolloutBuffer,
+    chunk_len: int,
+    discrete: bool,
+    device: torch.device,
+    agents: np.ndarray | None = None,
 ) -> np.ndarray:
-    """[14] Log-probs `(T, E, N)` of the stored actions under the current actor: every chunk in one
-    batched forward, from the stored hidden states, as in training."""
+    """[14] Log-probs `(T, E, N)` of the stored actions, under the current actor for `agents` (default all; the
+    others keep their rollout log-probs): every chunk in one batched forward, from the stored hidden states."""
     # A private generator: the chunks' order does not matter here, and the global RNG stream stays MAPPO's.
-    mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device))
-    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts)
-    log_probs = torch.empty_like(mb.old_log_probs)
+    mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device, agents=agents))
+    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts, mb.agents)
+    log_probs, current = torch.empty_like(mb.old_log_probs), buffer.per_agent(buffer.log_probs).copy()
     dist = action_distribution(out, log_std, mb.action_masks)
     log_probs[:, mb.index] = dist.log_prob(flat_actions(mb.actions, discrete)).reshape(mb.alive.shape)
-    return from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
+    current[..., slice(None) if agents is None else agents] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
+    return current
 
 
 def main(args: Args) -> Path:
@@ -669,20 +676,17 @@ def main(args: Args) -> Path:
                 obs = torch.as_tensor(next_obs["obs"], device=device)
                 state = torch.as_tensor(next_obs["state"], device=device)
                 masks = next_obs.get("action_mask")
-                with torch.no_grad():
+                with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
                     out, log_std, new_hidden = actor(
                         obs[None], hidden, torch.as_tensor(next_starts, device=device)[None]
                     )
-                    dist = action_distribution(
+                    actions, log_probs = sample_actions(  # the same draws as action_distribution's objects
                         out[0],
                         None if log_std is None else log_std[0],
                         None if masks is None else torch.as_tensor(masks, device=device),
                     )
-                    actions = dist.get_actions()
-                    log_probs = dist.log_prob(actions).reshape(E, N)
                     values_norm = critic(state)
                     values = value_norm.denormalize(values_norm)
-                actions = actions.reshape(E, N) if spec.discrete else actions.reshape(E, N, -1)
                 step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec, actor.squash))
                 rewards = np.repeat(rewards[:, None], N, axis=1).astype(np.float32)
                 for e, info in enumerate(infos):
@@ -732,7 +736,9 @@ def main(args: Args) -> Path:
                     preceding = updated & (np.arange(N) != agent)
                     updated[agent] = True
                     if preceding.any():  # [14] the already-updated agents' ratios under the current policy
-                        current = rollout_log_probs(actor, buffer, args.chunk_len, spec.discrete, device)
+                        current = rollout_log_probs(
+                            actor, buffer, args.chunk_len, spec.discrete, device, np.flatnonzero(preceding)
+                        )
                         log_ratios = (current - buffer.per_agent(buffer.log_probs)) * buffer.alive
                         ratio_product = preceding_ratio(log_ratios, preceding)
                         advantages = truncated_is_gae(
@@ -754,21 +760,19 @@ def main(args: Args) -> Path:
                     correction = torch.as_tensor(
                         to_chunks(preceding_correction(ratio_product, args.others_clip), args.chunk_len), device=device
                     )
-                    agent_mask = torch.zeros(N, device=device)
-                    agent_mask[agent] = 1.0
                     clip = agent_clip(args.clip_coef, position, N)  # [15]
                 for mb in buffer.recurrent_chunks(
-                    args.chunk_len, args.num_minibatches, advantages=turn_advantages, device=device
-                ):  # [7]
-                    mask = mb.alive * agent_mask  # [13] this agent's alive samples only
-                    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts)
+                    args.chunk_len, args.num_minibatches, advantages=turn_advantages, device=device, agents=[agent]
+                ):  # [7] [13] this agent's column only: agents do not interact in the actor or the critic
+                    mask = mb.alive  # this agent's alive samples
+                    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts, mb.agents)
                     dist = action_distribution(out, log_std, mb.action_masks)
                     new_log_probs = dist.log_prob(flat_actions(mb.actions, spec.discrete)).reshape(mb.alive.shape)
                     entropy = dist.entropy().reshape(mb.alive.shape)
                     log_ratio = new_log_probs - mb.old_log_probs
                     ratio = log_ratio.exp()
                     # [8] clipped surrogate of the corrected ratio [14], masked to this agent's alive steps [6]
-                    mb_correction = correction[:, mb.index, None]  # (L, B, 1): the same for every agent column
+                    mb_correction = correction[:, mb.index, None]  # (L, B, 1)
                     surrogate = a2po_surrogate(ratio, mb_correction, mb.advantages, clip)
                     policy_loss = -masked_mean(surrogate, mask)
                     entropy_mean = masked_mean(entropy, mask)
@@ -776,7 +780,7 @@ def main(args: Args) -> Path:
 
                     # The critic fits this agent's returns in its turn: over a whole update every sample trains it
                     # --update-epochs times, as in MAPPO, and the same minibatches serve both losses.
-                    new_values = critic(mb.states)
+                    new_values = critic(mb.states, mb.agents)
                     target = value_norm.normalize(mb.returns)
                     clipped = mb.old_values_norm + (new_values - mb.old_values_norm).clamp(
                         -args.value_clip, args.value_clip

@@ -104,6 +104,7 @@ from sb3_lorasa.common import (
     make_vec_env,
     rng_state,
     run_metadata,
+    sample_actions,
     save_checkpoint,
     set_rng_state,
     to_env_actions,
@@ -545,20 +546,17 @@ def main(args: Args) -> Path:
                 obs = torch.as_tensor(next_obs["obs"], device=device)
                 state = torch.as_tensor(next_obs["state"], device=device)
                 masks = next_obs.get("action_mask")
-                with torch.no_grad():
+                with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
                     out, log_std, new_hidden = actor(
                         obs[None], hidden, torch.as_tensor(next_starts, device=device)[None]
                     )
-                    dist = action_distribution(
+                    actions, log_probs = sample_actions(  # the same draws as action_distribution's objects
                         out[0],
                         None if log_std is None else log_std[0],
                         None if masks is None else torch.as_tensor(masks, device=device),
                     )
-                    actions = dist.get_actions()
-                    log_probs = dist.log_prob(actions).reshape(E, N)
                     values_norm = critic(state)
                     values = value_norm.denormalize(values_norm)
-                actions = actions.reshape(E, N) if spec.discrete else actions.reshape(E, N, -1)
                 step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec, actor.squash))
                 rewards = np.repeat(rewards[:, None], N, axis=1).astype(np.float32)
                 for e, info in enumerate(infos):

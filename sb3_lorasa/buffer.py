@@ -12,7 +12,7 @@ starting from the hidden state stored at rollout time, and keeps the agent axis 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -36,6 +36,7 @@ class RecurrentBatch(NamedTuple):
     episode_starts: torch.Tensor  # (L, B)
     hidden: torch.Tensor  # (B, N, H): the actor's state before the chunk's first step
     index: torch.Tensor  # (B,): chunk ids, to look up per-chunk data the caller keeps (A2PO)
+    agents: torch.Tensor | None = None  # the agents whose columns the batch holds (None: all N)
 
 
 class MultiAgentRolloutBuffer(RolloutBuffer):
@@ -110,18 +111,25 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         generator: torch.Generator | None = None,
         advantages: np.ndarray | None = None,
         device: torch.device | str = "cpu",
+        agents: Sequence[int] | None = None,
     ) -> Iterator[RecurrentBatch]:
         """Yield `num_minibatches` minibatches of shuffled chunks covering the whole rollout.
 
         `advantages` `(T, E, N)` overrides the buffer's own (A2PO recomputes them per agent).
+        `agents` keeps only these agents' columns (A2PO's turn of one agent); pass `mb.agents` on
+        to the actor and the critic. The chunks and their order do not depend on `agents`.
         """
         T, E = self.buffer_size, self.num_envs
         if T % chunk_len:
             raise ValueError(f"num_steps ({T}) must be a multiple of the chunk length ({chunk_len})")
         n_chunks = (T // chunk_len) * E
 
-        def chunked(array: np.ndarray) -> torch.Tensor:
+        columns = None if agents is None else np.asarray(agents, dtype=np.int64)
+
+        def chunked(array: np.ndarray, per_agent: bool = True) -> torch.Tensor:
             # (T, E, ...) -> (L, T/L * E, ...): chunk c = (start block, env)
+            if per_agent and columns is not None:
+                array = array[:, :, columns]
             array = array.reshape(T // chunk_len, chunk_len, E, *array.shape[2:])
             array = np.swapaxes(array, 0, 1).reshape(chunk_len, n_chunks, *array.shape[3:])
             return torch.as_tensor(array, device=device)
@@ -134,16 +142,18 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
             advantages=chunked(adv.astype(np.float32)),
             returns=chunked(self.per_agent(self.returns)),
             old_values_norm=chunked(self.values_norm),
-            states=chunked(self.states),
+            states=chunked(self.states, per_agent=False),
             alive=chunked(self.alive),
             action_masks=None if self.action_masks is None else chunked(self.action_masks),
-            episode_starts=chunked(self.per_agent(self.episode_starts)[:, :, 0]),
+            episode_starts=chunked(self.per_agent(self.episode_starts)[:, :, 0], per_agent=False),
         )
         hidden = chunked(self.hidden)[0]  # the stored state at each chunk's first step
+        agent_index = None if columns is None else torch.as_tensor(columns, device=device)
         order = torch.randperm(n_chunks, generator=generator)
         for idx in order.chunk(num_minibatches):
             yield RecurrentBatch(
                 **{k: None if v is None else v[:, idx] for k, v in fields.items()},
                 hidden=hidden[idx],
                 index=idx,
+                agents=agent_index,
             )

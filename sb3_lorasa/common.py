@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import math
 import os
 import pickle
 import platform
@@ -132,6 +133,29 @@ def action_distribution(
             dist.apply_masking(action_masks.reshape(flat.shape) > 0)
         return dist
     return DiagGaussianDistribution(out.shape[-1]).proba_distribution(flat, log_std.reshape(flat.shape))
+
+
+def sample_actions(
+    out: torch.Tensor, log_std: torch.Tensor | None, action_masks: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`(actions, log_probs)` sampled from `action_distribution(out, log_std, action_masks)`, for the rollout.
+
+    The same arithmetic and the same random draws as the SB3 / sb3-contrib objects (so the same
+    actions for the same seed, tests/test_fast_paths.py), without building distribution objects
+    at every step. Shapes: out `(..., A)`; actions `(...)` discrete, `(..., A)` continuous; log_probs `(...)`.
+    """
+    if log_std is None:  # sb3-contrib normalises the logits, masks them with -1e8 and normalises again
+        logits = out - out.logsumexp(dim=-1, keepdim=True)
+        if action_masks is not None:
+            logits = torch.where(action_masks > 0, logits, torch.tensor(-1e8, dtype=logits.dtype, device=logits.device))
+            logits = logits - logits.logsumexp(dim=-1, keepdim=True)
+        flat = logits.reshape(-1, logits.shape[-1])
+        actions = torch.multinomial(flat.softmax(-1), 1, True).T.reshape(out.shape[:-1])
+        return actions, logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    std = torch.ones_like(out) * log_std.exp()  # torch's Normal.rsample and log_prob, summed over dims as SB3
+    actions = out + torch.empty(out.shape, dtype=out.dtype, device=out.device).normal_() * std
+    log_probs = -((actions - out) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+    return actions, log_probs.sum(-1)
 
 
 def flat_actions(actions: torch.Tensor, discrete: bool) -> torch.Tensor:

@@ -14,6 +14,14 @@ sizes (hidden 64, rank 8) that is cheaper than two thin matmuls `(x A^T) B^T`
 (see benchmarks/lora_forward.py), and autograd still sends gradients only to A and B.
 
 `merge_lora` folds the adapters into plain per-agent weights for inference (paper Algorithm 3).
+
+Two fast paths, both exact:
+ - Outside autograd (rollouts, evaluation) a layer forms its per-agent weights once and reuses
+   them until a parameter changes: the cache is keyed on the parameters' identities and version
+   counters, which every in-place update (`optimizer.step`, `load_state_dict`, `copy_`) bumps.
+ - `agents=` runs a layer on a subset of agents: the input holds only those agents' columns, and
+   each column gets exactly the weights it gets in the full forward. Agents do not interact in
+   the actor, so A2PO's turn of agent i runs forward and backward on agent i's column only.
 """
 
 from __future__ import annotations
@@ -96,6 +104,7 @@ class AgentLinear(nn.Module):
         self.lora_alpha = 0.0
         self.lora_A: nn.Parameter | None = None
         self.lora_B: nn.Parameter | None = None
+        self._cache: tuple | None = None  # (tensors, versions, alpha, inference mode, params) of the last no-grad call
         self.reset_parameters()
         self._refresh_identity()
         self.register_load_state_dict_post_hook(lambda module, incompatible: module._refresh_identity())
@@ -148,43 +157,60 @@ class AgentLinear(nn.Module):
             )
         return self.scaling * torch.bmm(self.lora_B, self.lora_A)
 
-    def agent_weight(self) -> torch.Tensor:
-        """The weight each agent effectively uses, shape `(n_agents, out, in)`."""
+    def agent_weight(self, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """The weight each agent (of `agents`, default all) effectively uses, shape `(n, out, in)`."""
+        n = self.n_agents if agents is None else len(agents)
         if self.n_groups == 1:  # a broadcast view is cheaper than gathering N copies
-            base = self.weight[0].expand(self.n_agents, -1, -1)
+            base = self.weight[0].expand(n, -1, -1)
         elif self.identity_groups:
-            base = self.weight
+            base = self.weight if agents is None else self.weight[agents]
         else:
-            base = self.weight[self.group_of_agent]
+            base = self.weight[self.group_of_agent if agents is None else self.group_of_agent[agents]]
         if self.lora_A is None:
             return base
-        return torch.baddbmm(base, self.lora_B, self.lora_A, alpha=self.scaling)  # W[g(i)] + s B_i A_i
+        lora_A, lora_B = (self.lora_A, self.lora_B) if agents is None else (self.lora_A[agents], self.lora_B[agents])
+        return torch.baddbmm(base, lora_B, lora_A, alpha=self.scaling)  # W[g(i)] + s B_i A_i
 
-    def agent_bias(self) -> torch.Tensor | None:
+    def agent_bias(self, agents: torch.Tensor | None = None) -> torch.Tensor | None:
         if self.bias is None:
             return None
+        n = self.n_agents if agents is None else len(agents)
         if self.n_groups == 1:
-            return self.bias[0].expand(self.n_agents, -1)
+            return self.bias[0].expand(n, -1)
         if self.identity_groups:
-            return self.bias
-        return self.bias[self.group_of_agent]
+            return self.bias if agents is None else self.bias[agents]
+        return self.bias[self.group_of_agent if agents is None else self.group_of_agent[agents]]
 
-    def effective_params(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def effective_params(self, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """`(weight, bias)` to apply with `apply_agent_linear`; shared layers keep a 2-D weight.
 
-        A recurrent layer calls this once per sequence rather than once per time step.
+        A recurrent layer calls this once per sequence rather than once per time step. Outside
+        autograd the result for all agents is cached until a parameter changes (see the module
+        docstring), so a rollout forms `W + s B A` once, not at every step.
         """
         if self.n_groups == 1 and self.lora_A is None:
             return self.weight[0], None if self.bias is None else self.bias[0]
-        return self.agent_weight(), self.agent_bias()
+        if agents is not None or torch.is_grad_enabled():
+            return self.agent_weight(agents), self.agent_bias(agents)
+        own = (self.weight, self.bias, self.lora_A, self.lora_B, self.group_of_agent)
+        tensors = tuple(t for t in own if t is not None)
+        if any(t.is_inference() for t in tensors):  # no version counters to key on
+            return self.agent_weight(), self.agent_bias()
+        key = (tuple(t._version for t in tensors), self.lora_alpha, torch.is_inference_mode_enabled())
+        cache = self._cache
+        if cache is None or cache[1:4] != key or any(a is not b for a, b in zip(cache[0], tensors, strict=True)):
+            cache = self._cache = (tensors, *key, (self.agent_weight(), self.agent_bias()))
+        return cache[4]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() < 2 or x.shape[-2] != self.n_agents or x.shape[-1] != self.in_features:
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """`x (..., n_agents, in)`, or `(..., len(agents), in)` holding the columns of `agents` only."""
+        n = self.n_agents if agents is None else len(agents)
+        if x.dim() < 2 or x.shape[-2] != n or x.shape[-1] != self.in_features:
             raise ValueError(
-                f"AgentLinear: input must have shape (..., n_agents={self.n_agents}, in_features={self.in_features}), "
+                f"AgentLinear: input must have shape (..., {n} agents, in_features={self.in_features}), "
                 f"got {tuple(x.shape)}"
             )
-        return apply_agent_linear(x, *self.effective_params())
+        return apply_agent_linear(x, *self.effective_params(agents))
 
     def extra_repr(self) -> str:
         text = (
@@ -240,22 +266,25 @@ class AgentGRU(nn.Module):
                 nn.init.uniform_(proj.bias, -bound, bound)
 
     def forward(
-        self, x: torch.Tensor, h0: torch.Tensor, episode_starts: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        h0: torch.Tensor,
+        episode_starts: torch.Tensor | None = None,
+        agents: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Run over a sequence.
 
         x: `(T, B, N, input)`; h0: `(B, N, hidden)`; episode_starts: `(T, B)` or `(T, B, N)`, 1 where
         the hidden state is reset to zero *before* step t. Returns `(outputs (T, B, N, hidden), h_T)`.
+        With `agents`, N is `len(agents)` and the columns are those agents'.
         """
-        if x.dim() != 4 or x.shape[2] != self.n_agents or x.shape[3] != self.input_size:
+        n = self.n_agents if agents is None else len(agents)
+        if x.dim() != 4 or x.shape[2] != n or x.shape[3] != self.input_size:
             raise ValueError(
-                f"AgentGRU: x must have shape (T, B, n_agents={self.n_agents}, "
-                f"input_size={self.input_size}), got {tuple(x.shape)}"
+                f"AgentGRU: x must have shape (T, B, {n} agents, input_size={self.input_size}), got {tuple(x.shape)}"
             )
-        if h0.shape != (x.shape[1], self.n_agents, self.hidden_size):
-            raise ValueError(
-                f"AgentGRU: h0 must have shape {(x.shape[1], self.n_agents, self.hidden_size)}, got {tuple(h0.shape)}"
-            )
+        if h0.shape != (x.shape[1], n, self.hidden_size):
+            raise ValueError(f"AgentGRU: h0 must have shape {(x.shape[1], n, self.hidden_size)}, got {tuple(h0.shape)}")
         keep = None
         if episode_starts is not None:
             if episode_starts.shape not in (x.shape[:2], x.shape[:3]):
@@ -266,18 +295,19 @@ class AgentGRU(nn.Module):
             keep = 1.0 - episode_starts.to(x.dtype)
             keep = keep.reshape(*keep.shape[:2], -1, 1)  # broadcast over agents and hidden units
 
-        gates_x = self.input_proj(x)
-        weight, bias = self.hidden_proj.effective_params()
+        # unbind, not gates_x[t]: the backward of T selects would write T zero-filled copies of gates_x
+        gates_x = self.input_proj(x, agents).unbind(0)
+        steps_keep = keep.unbind(0) if keep is not None else None
+        weight, bias = self.hidden_proj.effective_params(agents)
+        two = 2 * self.hidden_size
         h = h0
         outputs = []
-        for t in range(x.shape[0]):
-            if keep is not None:
-                h = h * keep[t]
-            x_r, x_z, x_n = gates_x[t].chunk(3, dim=-1)
-            h_r, h_z, h_n = apply_agent_linear(h, weight, bias).chunk(3, dim=-1)
-            r = torch.sigmoid(x_r + h_r)
-            z = torch.sigmoid(x_z + h_z)
-            n = torch.tanh(x_n + r * h_n)
+        for t, gx in enumerate(gates_x):
+            if steps_keep is not None:
+                h = h * steps_keep[t]
+            gh = apply_agent_linear(h, weight, bias)
+            r, z = torch.sigmoid(gx[..., :two] + gh[..., :two]).chunk(2, dim=-1)  # gates r and z in one op
+            n = torch.tanh(gx[..., two:] + r * gh[..., two:])
             h = (1.0 - z) * n + z * h
             outputs.append(h)
         return torch.stack(outputs), h

@@ -77,14 +77,14 @@ class GaussianHead(nn.Module):
         self.std_logit = AgentLinear(1, action_dim, n_agents, n_groups, group_of_agent, bias=False)
         nn.init.constant_(self.std_logit.weight, STD_LOGIT_INIT)
 
-    def log_std(self) -> torch.Tensor:
-        """`(action_dim,)` when one `p` serves every agent, else `(n_agents, action_dim)`."""
-        weight, _ = self.std_logit.effective_params()
+    def log_std(self, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """`(action_dim,)` when one `p` serves every agent, else `(n_agents or len(agents), action_dim)`."""
+        weight, _ = self.std_logit.effective_params(agents)
         return F.logsigmoid(weight[..., 0]) + math.log(STD_SCALE)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = self.mean(x)
-        return mean, self.log_std().expand_as(mean)
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.mean(x, agents)
+        return mean, self.log_std(agents).expand_as(mean)
 
 
 class RecurrentActor(nn.Module):
@@ -132,22 +132,28 @@ class RecurrentActor(nn.Module):
         return torch.zeros(batch, self.n_agents, self.hidden_size, device=device)
 
     def forward(
-        self, obs: torch.Tensor, hidden: torch.Tensor, episode_starts: torch.Tensor
+        self,
+        obs: torch.Tensor,
+        hidden: torch.Tensor,
+        episode_starts: torch.Tensor,
+        agents: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """obs `(T, B, N, D)`, hidden `(B, N, H)`, episode_starts `(T, B)`.
 
         Returns `(logits_or_mean, log_std_or_None, hidden_T)`, each output `(T, B, N, ...)`.
+        `agents` (indices): obs and hidden hold only these agents' columns, and so do the outputs;
+        agents do not interact, so each column equals its column of the full forward.
         """
-        ids = self.agent_ids.expand(*obs.shape[:-1], self.n_agents)
-        x = self.obs_norm(torch.cat([obs, ids], dim=-1))
-        x = torch.relu(self.fc1(x))
-        x = torch.relu(self.fc2(x))
-        x = torch.relu(self.fc3(x))
-        x, hidden = self.gru(x, hidden, episode_starts)
-        x = torch.relu(self.fc6(self.gru_norm(x)))
+        ids = self.agent_ids if agents is None else self.agent_ids[agents]
+        x = self.obs_norm(torch.cat([obs, ids.expand(*obs.shape[:-1], self.n_agents)], dim=-1))
+        x = torch.relu(self.fc1(x, agents))
+        x = torch.relu(self.fc2(x, agents))
+        x = torch.relu(self.fc3(x, agents))
+        x, hidden = self.gru(x, hidden, episode_starts, agents)
+        x = torch.relu(self.fc6(self.gru_norm(x), agents))
         if self.discrete:
-            return self.head(x), None, hidden
-        mean, log_std = self.head(x)
+            return self.head(x, agents), None, hidden
+        mean, log_std = self.head(x, agents)
         return mean, log_std, hidden
 
 
@@ -175,8 +181,8 @@ class Critic(nn.Module):
             linear(hidden_size, 1, 1.0),
         )
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        """state `(..., S)` -> normalised values `(..., n_agents)`."""
-        state = state.unsqueeze(-2).expand(*state.shape[:-1], self.n_agents, state.shape[-1])
-        ids = self.agent_ids.expand(*state.shape[:-1], self.n_agents)
-        return self.net(torch.cat([state, ids], dim=-1)).squeeze(-1)
+    def forward(self, state: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`."""
+        ids = self.agent_ids if agents is None else self.agent_ids[agents]
+        state = state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1])
+        return self.net(torch.cat([state, ids.expand(*state.shape[:-1], self.n_agents)], dim=-1)).squeeze(-1)
