@@ -144,11 +144,11 @@ def sample_actions(
     actions for the same seed, tests/test_fast_paths.py), without building distribution objects
     at every step. Shapes: out `(..., A)`; actions `(...)` discrete, `(..., A)` continuous; log_probs `(...)`.
     """
-    if log_std is None:  # sb3-contrib normalises the logits, masks them with -1e8 and normalises again
+    if log_std is None:  # sb3-contrib normalises the logits, masks them with -1e8 (or not) and normalises again
         logits = out - out.logsumexp(dim=-1, keepdim=True)
         if action_masks is not None:
             logits = torch.where(action_masks > 0, logits, torch.tensor(-1e8, dtype=logits.dtype, device=logits.device))
-            logits = logits - logits.logsumexp(dim=-1, keepdim=True)
+        logits = logits - logits.logsumexp(dim=-1, keepdim=True)
         flat = logits.reshape(-1, logits.shape[-1])
         actions = torch.multinomial(flat.softmax(-1), 1, True).T.reshape(out.shape[:-1])
         return actions, logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)

@@ -190,8 +190,8 @@ class AgentLinear(nn.Module):
         """
         if self.n_groups == 1 and self.lora_A is None:
             return self.weight[0], None if self.bias is None else self.bias[0]
-        if agents is not None or torch.is_grad_enabled():
-            return self.agent_weight(agents), self.agent_bias(agents)
+        if agents is not None or torch.is_grad_enabled() or (self.lora_A is None and self.identity_groups):
+            return self.agent_weight(agents), self.agent_bias(agents)  # the last: plain per-agent weights, no work
         own = (self.weight, self.bias, self.lora_A, self.lora_B, self.group_of_agent)
         tensors = tuple(t for t in own if t is not None)
         if any(t.is_inference() for t in tensors):  # no version counters to key on

@@ -1,0 +1,222 @@
+"""The fast paths of the rollout and the update give what the plain paths give.
+
+- `sample_actions` draws the same actions and log-probs as SB3's distribution objects;
+- the no-grad weight cache of `AgentLinear` equals the forward with autograd and is refreshed by
+  every parameter update;
+- `agents=` (a subset of agents' columns) equals the full forward, outputs and gradients.
+"""
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+
+from sb3_lorasa.buffer import MultiAgentRolloutBuffer
+from sb3_lorasa.common import action_distribution, flat_actions, sample_actions
+from sb3_lorasa.lora import AgentLinear, add_lora, merge_lora
+from sb3_lorasa.networks import Critic, RecurrentActor
+
+N, OBS, ACT, H = 4, 7, 5, 16
+
+
+def randomise(module: torch.nn.Module, seed: int = 0) -> None:
+    """Random values in every parameter (adapters included, so that B A is not zero)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
+
+
+# ---- sample_actions ----------------------------------------------------------------------------
+@pytest.mark.parametrize("masked", [False, True])
+def test_categorical_fast_path_draws_what_sb3_draws(masked):
+    torch.manual_seed(0)
+    logits = torch.randn(6, N, ACT) * 3
+    masks = (torch.rand(6, N, ACT) < 0.6).float() if masked else None
+    if masks is not None:
+        masks[..., 0] = 1.0  # at least one legal action
+    torch.manual_seed(1)
+    dist = action_distribution(logits, None, masks)
+    expected = dist.get_actions().reshape(6, N)
+    expected_log_probs = dist.log_prob(expected.reshape(-1)).reshape(6, N)
+    torch.manual_seed(1)
+    actions, log_probs = sample_actions(logits, None, masks)
+    assert torch.equal(actions, expected)
+    assert torch.equal(log_probs, expected_log_probs)
+    if masks is not None:
+        assert bool((masks.gather(-1, actions.unsqueeze(-1)) > 0).all())
+
+
+def test_gaussian_fast_path_draws_what_sb3_draws():
+    torch.manual_seed(0)
+    mean = torch.randn(6, N, ACT)
+    log_std = (torch.randn(N, ACT) * 0.5).expand_as(mean)
+    torch.manual_seed(1)
+    dist = action_distribution(mean, log_std, None)
+    expected = dist.get_actions().reshape(6, N, ACT)
+    expected_log_probs = dist.log_prob(flat_actions(expected, False)).reshape(6, N)
+    torch.manual_seed(1)
+    actions, log_probs = sample_actions(mean, log_std, None)
+    assert torch.equal(actions, expected)
+    torch.testing.assert_close(log_probs, expected_log_probs, rtol=0, atol=1e-6)
+
+
+def test_gaussian_fast_path_gives_the_tanh_squashed_ratio():
+    """The buffer stores u and log N(u); PPO's ratio equals that of SB3's squashed Gaussian."""
+    torch.manual_seed(0)
+    mean, log_std = torch.randn(6, N, ACT), torch.randn(6, N, ACT) * 0.3
+    u, old_log_prob = sample_actions(mean, log_std, None)
+    new_mean, new_log_std = mean + 0.1 * torch.randn_like(mean), log_std + 0.05
+    new_log_prob = action_distribution(new_mean, new_log_std, None).log_prob(flat_actions(u, False)).reshape(6, N)
+
+    def squashed(m: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        dist = SquashedDiagGaussianDistribution(ACT).proba_distribution(m.reshape(-1, ACT), s.reshape(-1, ACT))
+        return dist.log_prob(torch.tanh(u).reshape(-1, ACT), u.reshape(-1, ACT)).reshape(6, N)
+
+    torch.testing.assert_close(
+        (new_log_prob - old_log_prob).exp(), (squashed(new_mean, new_log_std) - squashed(mean, log_std)).exp()
+    )
+
+
+# ---- the weight cache ----------------------------------------------------------------------------
+def actor_and_inputs(sharing: str = "ps", lora: bool = True, discrete: bool = True, seed: int = 0):
+    torch.manual_seed(seed)
+    clusters = [0, 1, 0, 1] if sharing == "seps" else None
+    actor = RecurrentActor(OBS, N, ACT, discrete, H, sharing, clusters)
+    if lora:
+        add_lora(actor, 3)
+    randomise(actor, seed)
+    obs, hidden = torch.randn(5, 3, N, OBS), torch.randn(3, N, H)
+    starts = (torch.rand(5, 3) < 0.3).float()
+    return actor, (obs, hidden, starts)
+
+
+def outputs(actor, inputs, agents=None):
+    return [t for t in actor(*inputs, agents) if t is not None]
+
+
+@pytest.mark.parametrize("mode", [torch.no_grad, torch.inference_mode])
+def test_cached_weights_equal_the_autograd_forward(mode):
+    actor, inputs = actor_and_inputs()
+    expected = [t.detach() for t in outputs(actor, inputs)]
+    with mode():
+        first, again = outputs(actor, inputs), outputs(actor, inputs)  # the second call uses the cache
+    assert actor.fc1._cache is not None
+    for e, a, b in zip(expected, first, again, strict=True):
+        assert torch.equal(a, e) and torch.equal(b, e)
+
+
+def test_training_after_a_rollout_uses_fresh_weights():
+    actor, inputs = actor_and_inputs()
+    optimizer = torch.optim.Adam([p for p in actor.parameters() if p.requires_grad], lr=0.05)
+    with torch.inference_mode():
+        before = outputs(actor, inputs)  # fills the cache
+    loss = sum(t.square().mean() for t in outputs(actor, inputs))
+    loss.backward()
+    optimizer.step()
+    expected = [t.detach() for t in outputs(actor, inputs)]  # autograd: never cached
+    for mode in (torch.no_grad, torch.inference_mode):
+        with mode():
+            after = outputs(actor, inputs)
+        for e, a, b in zip(expected, after, before, strict=True):
+            assert torch.equal(a, e) and not torch.equal(a, b)
+
+
+def test_cache_follows_load_state_dict_new_adapters_and_alpha():
+    layer = AgentLinear(6, 5, N, n_groups=2, group_of_agent=[0, 1, 1, 0])
+    x = torch.randn(3, N, 6)
+    with torch.no_grad():
+        y0 = layer(x)
+        other = AgentLinear(6, 5, N, n_groups=2, group_of_agent=[0, 1, 1, 0])
+        layer.load_state_dict(other.state_dict())
+        assert torch.equal(layer(x), other(x)) and not torch.equal(layer(x), y0)
+        layer.add_lora(2)
+        layer.lora_B.normal_()
+        with_lora = layer(x)
+        assert not torch.equal(with_lora, other(x))
+        layer.lora_alpha = 5.0
+        assert not torch.equal(layer(x), with_lora)
+    assert torch.equal(layer(x).detach(), torch.no_grad()(layer)(x))
+
+
+def test_merged_actor_equals_the_cached_lora_actor():
+    actor, inputs = actor_and_inputs()
+    merged = merge_lora(actor)
+    with torch.inference_mode():
+        for a, b in zip(outputs(actor, inputs), outputs(merged, inputs), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+# ---- a subset of agents -------------------------------------------------------------------------
+@pytest.mark.parametrize("sharing", ["ps", "nps", "mtl", "seps"])
+@pytest.mark.parametrize("lora", [False, True])
+@pytest.mark.parametrize("discrete", [True, False])
+def test_subset_forward_and_gradients_equal_the_full_forward(sharing, lora, discrete):
+    actor, (obs, hidden, starts) = actor_and_inputs(sharing, lora, discrete)
+    for agents in ([2], [0, 3]):
+        index = torch.tensor(agents)
+        weights = [torch.randn(t.shape) for t in outputs(actor, (obs, hidden, starts))]
+        full = outputs(actor, (obs, hidden, starts))
+        actor.zero_grad()
+        # the loss reads only the chosen columns (hidden_T: its agent axis is 1, not 2)
+        picked = [(t * w).index_select(1 if t.dim() == 3 else 2, index) for t, w in zip(full, weights, strict=True)]
+        sum(t.sum() for t in picked).backward()
+        full_grads = {n: p.grad.clone() for n, p in actor.named_parameters() if p.grad is not None}
+        sub = outputs(actor, (obs[:, :, index], hidden[:, index], starts), index)
+        for f, s in zip(full, sub, strict=True):
+            torch.testing.assert_close(s, f.index_select(1 if f.dim() == 3 else 2, index), rtol=0, atol=1e-6)
+        actor.zero_grad()
+        sub_weights = [w.index_select(1 if w.dim() == 3 else 2, index) for w in weights]
+        sum((t * w).sum() for t, w in zip(sub, sub_weights, strict=True)).backward()
+        for name, p in actor.named_parameters():
+            if name in full_grads:
+                torch.testing.assert_close(p.grad, full_grads[name], rtol=1e-5, atol=1e-6, msg=name)
+            else:
+                assert p.grad is None or not p.grad.any(), name
+
+
+def test_subset_critic_equals_the_full_critic():
+    torch.manual_seed(0)
+    critic = Critic(9, N, H)
+    state = torch.randn(5, 3, 9)
+    full = critic(state)
+    full[..., [1, 3]].sum().backward()
+    grads = [p.grad.clone() for p in critic.parameters()]
+    critic.zero_grad()
+    sub = critic(state, torch.tensor([1, 3]))
+    torch.testing.assert_close(sub, full[..., [1, 3]], rtol=0, atol=1e-6)
+    sub.sum().backward()
+    for p, g in zip(critic.parameters(), grads, strict=True):
+        torch.testing.assert_close(p.grad, g, rtol=1e-5, atol=1e-6)
+
+
+def test_buffer_chunks_of_one_agent_are_the_columns_of_the_full_chunks():
+    T, E, L = 20, 3, 5
+    rng = np.random.default_rng(0)
+    buffer = MultiAgentRolloutBuffer(T, E, N, OBS, 9, spaces.Discrete(ACT), H, 0.99, 0.95)
+    buffer.reset()
+    for _ in range(T):
+        buffer.add_step(
+            rng.normal(size=(E, N, OBS)).astype(np.float32),
+            rng.integers(ACT, size=(E, N)),
+            rng.normal(size=(E, N)).astype(np.float32),
+            (rng.random(E) < 0.1).astype(np.float32),
+            torch.randn(E, N),
+            torch.randn(E, N),
+            torch.randn(E, N),
+            rng.normal(size=(E, 9)).astype(np.float32),
+            (rng.random((E, N)) < 0.9).astype(np.float32),
+            (rng.random((E, N, ACT)) < 0.7).astype(np.float32),
+            torch.randn(E, N, H),
+        )
+    buffer.compute_returns_and_advantage(torch.zeros(E * N), np.zeros(E * N))
+    full = list(buffer.recurrent_chunks(L, 2, torch.Generator().manual_seed(3)))
+    one = list(buffer.recurrent_chunks(L, 2, torch.Generator().manual_seed(3), agents=[2]))
+    for f, o in zip(full, one, strict=True):
+        assert torch.equal(o.index, f.index) and o.agents.tolist() == [2] and f.agents is None
+        for field in ("obs", "actions", "old_log_probs", "advantages", "returns", "old_values_norm", "alive"):
+            assert torch.equal(getattr(o, field), getattr(f, field)[:, :, [2]]), field
+        assert torch.equal(o.action_masks, f.action_masks[:, :, [2]])
+        assert torch.equal(o.hidden, f.hidden[:, [2]])
+        assert torch.equal(o.states, f.states) and torch.equal(o.episode_starts, f.episode_starts)
