@@ -473,12 +473,7 @@ def from_chunks(array: np.ndarray, num_envs: int) -> np.ndarray:
 
 @torch.inference_mode()
 def rollout_log_probs(
-    actor: RecurrentActor,
-    buffer: MultiAgentRolloutBuffer,
-    chunk_len: int,
-    discrete: bool,
-    device: torch.device,
-    agents: np.ndarray | None = None,
+    actor: RecurrentActor, buffer: MultiAgentRolloutBuffer, chunk_len: int, discrete: bool, device, agents=None
 ) -> np.ndarray:
     """[14] Log-probs `(T, E, N)` of the stored actions, under the current actor for `agents` (default all; the
     others keep their rollout log-probs): every chunk in one batched forward, from the stored hidden states."""
