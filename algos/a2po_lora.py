@@ -43,7 +43,7 @@ Implementation details (the numbers mark the code below):
      adapters get gradients only from that agent's samples, because the agent axis is kept.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
-     normaliser, RNG states, counters and (with the default dummy vec env) the envs themselves,
+     normaliser, RNG states, counters and (with any --vec-env but subproc) the envs themselves,
      so a resumed run continues exactly. backbone.pt / adapters.pt hold only tensors and plain
      data, read with torch.load(weights_only=True); only `--resume` unpickles the envs (envs.pkl),
      so resume only your own runs. The run folder's metadata.json and every checkpoint record the
@@ -93,12 +93,14 @@ from sb3_lorasa.common import (
     ValueNormalizer,
     action_distribution,
     check_compatible,
+    env_snapshot,
     evaluate,
     flat_actions,
     load_backbone,
     load_checkpoint,
     make_array_env,
     make_vec_env,
+    restore_vec_env,
     rng_state,
     run_metadata,
     save_checkpoint,
@@ -195,8 +197,8 @@ class Args:
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
     """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
-    vec_env: Literal["dummy", "subproc"] = "dummy"
-    """SB3 vec env; resume restores the envs exactly only with dummy"""
+    vec_env: Literal["auto", "numba", "dummy", "subproc"] = "auto"
+    """auto: numba (all envs in one compiled call) for combat maps, else dummy; or SB3's dummy / subproc"""
     device: Literal["cpu", "cuda"] = "cpu"
     """torch device"""
     torch_deterministic: bool = True
@@ -591,8 +593,8 @@ def main(args: Args) -> Path:
         wandb.init(project=args.wandb_project_name, name=run_dir.name, config=asdict(args), sync_tensorboard=True)
 
     # ---- Vectorised envs (restored exactly on resume) ---------------------------------------------
-    if env_state is not None and args.vec_env == "dummy":
-        vec_env = make_vec_env(args.env, E, args.seed, env_fns=[lambda e=e: e for e in env_state["envs"]])
+    if env_state is not None:  # saved for every vec env but subproc
+        vec_env = restore_vec_env(env_state["envs"], args.seed)
         next_obs, next_starts = env_state["next_obs"], env_state["next_starts"]
         hidden = torch.as_tensor(env_state["hidden"], device=device)
         recent_returns, recent_wins = env_state["recent_returns"], env_state["recent_wins"]
@@ -630,9 +632,9 @@ def main(args: Args) -> Path:
             "lora": {"rank": args.rank, "alpha": args.lora_alpha, "layers": list(args.lora_layers)},
         }
         envs_now = None
-        if args.vec_env == "dummy":
+        if (snapshot := env_snapshot(vec_env)) is not None:
             envs_now = {
-                "envs": vec_env.envs,
+                "envs": snapshot,
                 "next_obs": next_obs,
                 "next_starts": next_starts,
                 "hidden": hidden.cpu().numpy(),

@@ -51,14 +51,63 @@ def make_array_env(env_id: str, render_mode: str | None = None) -> envs.ArrayEnv
     return envs.ArrayEnv(envs.make_env(env_id, **kwargs))
 
 
+VEC_ENV_KINDS = ("auto", "numba", "dummy", "subproc")
+
+
 def make_vec_env(
-    env_id: str, num_envs: int, seed: int, kind: str = "dummy", env_fns: list[Callable[[], Any]] | None = None
+    env_id: str, num_envs: int, seed: int, kind: str = "auto", env_fns: list[Callable[[], Any]] | None = None
 ) -> VecEnv:
-    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset)."""
+    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset).
+
+    `kind`: "numba" is `envs.vec_combat.VecCombatEnv` (combat maps only: all copies stepped in one
+    compiled call, the same trajectories as "dummy"); "dummy" / "subproc" are SB3's DummyVecEnv /
+    SubprocVecEnv of `ArrayEnv`s; "auto" is "numba" for combat maps and "dummy" otherwise.
+    """
+    if kind not in VEC_ENV_KINDS:
+        raise ConfigError(f"unknown vec env kind {kind!r}; known: {', '.join(VEC_ENV_KINDS)}")
+    if kind in ("auto", "numba") and env_fns is None:
+        combat = _combat_env(env_id)
+        if combat is not None:
+            from envs.vec_combat import VecCombatEnv
+
+            vec_env: VecEnv = VecCombatEnv(combat, num_envs)
+            vec_env.seed(seed)
+            return vec_env
+        if kind == "numba":
+            raise ConfigError(f"--vec-env numba needs a combat map, and {env_id!r} is not one: use auto or dummy")
     fns = env_fns or [lambda: make_array_env(env_id) for _ in range(num_envs)]
     vec_env = SubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
     vec_env.seed(seed)
     return vec_env
+
+
+def _combat_env(env_id: str) -> Any | None:
+    """The PettingZoo env of `env_id` if it is a plain `CombatEnv` (any registered combat map), else
+    None: also for a subclass or an instance with a method replaced, which the twin would ignore."""
+    if envs.is_mamujoco(env_id):
+        return None
+    from envs.combat import CombatEnv
+
+    env = envs.make_env(env_id)
+    plain = type(env) is CombatEnv and not any(callable(value) for value in vars(env).values())
+    return env if plain else None
+
+
+def env_snapshot(vec_env: VecEnv) -> Any | None:
+    """What a checkpoint pickles to restore `vec_env` exactly (`--resume`), None where that is not
+    possible (SubprocVecEnv: its envs live in other processes)."""
+    if isinstance(vec_env, DummyVecEnv):
+        return vec_env.envs
+    from envs.vec_combat import VecCombatEnv
+
+    return vec_env if isinstance(vec_env, VecCombatEnv) else None
+
+
+def restore_vec_env(snapshot: Any, seed: int) -> VecEnv:
+    """The vec env of an `env_snapshot` (a VecCombatEnv, or the envs of a DummyVecEnv)."""
+    if isinstance(snapshot, VecEnv):
+        return snapshot
+    return make_vec_env("", len(snapshot), seed, "dummy", env_fns=[lambda e=e: e for e in snapshot])
 
 
 @dataclass
