@@ -227,10 +227,16 @@ MAMUJOCO_DEFAULTS = dict(
     update_epochs=5,
     ent_coef=0.0,
 )
+# Combat maps: 4 minibatches as well. The paper's SMAC rollouts are 32000 steps per update, ours 800
+# (8 envs x 100 steps), and with 1 minibatch PPO took 5 Adam steps per update. Measured side by
+# side at the default 500k steps (MAPPO PS, seed 1, greedy eval over 32 episodes): 3m reached 0.97
+# at 100k and 1.0 from 200k with 4 minibatches; with 1 it stayed at 0.5-0.7 through 1.1M steps
+# (10-episode evals; 0.74 over 200 episodes at 500k, seeds 1 and 2). 15 epochs of 1 minibatch
+# (MAPPO's SMAC setting) also solved 3m (1.0 at 200k) at about 3x the update time.
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,
-    num_minibatches=1,
+    num_minibatches=4,
     learning_rate=5e-4,
     gae_lambda=0.95,
     update_epochs=5,
