@@ -38,12 +38,7 @@ class Config(NamedTuple):
     episode_limit: int
     replace_illegal: bool  # illegal_action="noop": a masked-out action of a live agent becomes stop
     compensated_sum: bool  # Python >= 3.12's sum() of floats is compensated (see _team_reward)
-    # start formation (see CombatEnv.reset and CombatEnv._formation)
-    ally_x: float
-    enemy_x: float
-    centre_y: float
-    spacing: float
-    rows: int
+    # start jitter (see CombatEnv.reset; the positions before jitter come with the stat table)
     army_jitter: float
     unit_jitter: float
 
@@ -82,24 +77,17 @@ def noise_per_reset(n_units: int) -> int:
 
 
 @njit(cache=True)
-def _formation(
-    units: np.ndarray, first: int, n: int, x: float, y: float, backward: float, c: Config,
-    noise: np.ndarray, k: int,
-) -> int:
-    """CombatEnv._formation for units first..first+n-1, from the draws noise[k:]; returns the
-    next unused index. Same operations in the same order, so the same float64 results."""
-    rows = min(n, c.rows)
-    n_cols = (n + c.rows - 1) // c.rows
+def _jitter(units: np.ndarray, first: int, n: int, c: Config, noise: np.ndarray, k: int) -> int:
+    """CombatEnv.reset's start jitter of units first..first+n-1 (their unjittered positions come
+    with the stat table), from the draws noise[k:]; returns the next unused index. Same operations
+    in the same order as numpy's `uniform`, so the same float64 results."""
     army = -c.army_jitter + (c.army_jitter - -c.army_jitter) * noise[k]
     k += 1
-    for i in range(n):
-        col = i // c.rows
-        xs = x + backward * (col - 0.5 * (n_cols - 1)) * c.spacing
-        ys = y + (i % c.rows - 0.5 * (rows - 1)) * c.spacing
-        ys = ys + army
-        u = first + i
-        units[u, K.X] = xs + (-c.unit_jitter + (c.unit_jitter - -c.unit_jitter) * noise[k])
-        units[u, K.Y] = ys + (-c.unit_jitter + (c.unit_jitter - -c.unit_jitter) * noise[k + 1])
+    for u in range(first, first + n):
+        units[u, K.Y] = units[u, K.Y] + army
+    for u in range(first, first + n):
+        units[u, K.X] = units[u, K.X] + (-c.unit_jitter + (c.unit_jitter - -c.unit_jitter) * noise[k])
+        units[u, K.Y] = units[u, K.Y] + (-c.unit_jitter + (c.unit_jitter - -c.unit_jitter) * noise[k + 1])
         k += 2
     return k
 
@@ -111,8 +99,8 @@ def place_armies(units: np.ndarray, stats: np.ndarray, c: Config, noise: np.ndar
     numpy's mean as CombatEnv does (numpy sums pairwise, a plain loop would not round the same)."""
     units[:] = stats
     n, n_allies = units.shape[0], c.n_allies
-    k = _formation(units, 0, n_allies, c.ally_x, c.centre_y, -1.0, c, noise, k)
-    k = _formation(units, n_allies, n - n_allies, c.enemy_x, c.centre_y, 1.0, c, noise, k)
+    k = _jitter(units, 0, n_allies, c, noise, k)
+    k = _jitter(units, n_allies, n - n_allies, c, noise, k)
     for u in range(n):
         units[u, K.HP] = units[u, K.HP_MAX]
         units[u, K.SHIELD] = units[u, K.SHIELD_MAX]

@@ -20,10 +20,12 @@ Simplifications (SC2 is far richer): an open square arena without terrain; no pr
 land at the end of the tick they are fired in); collisions are a pairwise push-apart of ground
 units; the colossus beam hits every ground enemy within 0.5 of a 3-unit segment through its
 target, perpendicular to the shot; medivacs heal 9 hp/s for 1 energy per 3 hp; zealots, colossi
-and marauders cannot shoot air (the medivac). Each army starts in columns of up to 5 units, 1.5
-apart, 14 from the other army's centre (SMAClite's group centres, beyond sight range), jittered
-by the seed. SMAC's exact layouts are not known here, and a denser block moved the scripted
-teams' win rates (benchmarks/combat_calibration.py) by tens of points.
+and marauders cannot shoot air (the medivac). Each army starts as SMAClite lays out SMAC's maps: a square
+block of touching units (`square_block`), 14 from the other army's centre (SMAClite's group
+centres, beyond sight range), with the types listed first (stalkers, colossi, medivacs) at the
+back; the block's y and each unit are jittered by the seed. SMAC's exact layouts are not known
+here, and the layout moves the scripted teams' win rates (benchmarks/combat_calibration.py) by
+tens of points; the README compares the layouts we tried.
 
 The built-in enemy follows SC2's per-unit targeting, as SMAC's maps set it up:
 - at reset every enemy gets one attack-move order toward the centre of the allies' start; nothing
@@ -64,6 +66,7 @@ at the end of an episode (win, loss, draw or time limit) every agent in that ste
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Literal
@@ -142,9 +145,7 @@ MAPS: dict[str, CombatMap] = {
 
 ARENA_SIZE = 32.0
 START_GAP = 14.0  # distance between the two armies' centres at the start (beyond sight range)
-FORMATION_SPACING = 1.5
-FORMATION_ROWS = 5
-UNIT_JITTER = 0.5  # start positions: uniform per-unit jitter in [-0.5, 0.5] on x and y ...
+UNIT_JITTER = 0.1  # start positions: uniform per-unit jitter in [-0.1, 0.1] on x and y ...
 ARMY_JITTER = 1.0  # ... plus a jitter of the whole army's y in [-1, 1]
 GAME_SECONDS_PER_STEP = 8 / 22.4  # SMAC: 8 game loops per agent step, 22.4 loops per second
 SCAN_RANGE_MIN = 5.0  # SC2's target acquisition range: max(5, weapon range + 0.5), edge to edge
@@ -184,6 +185,24 @@ def _resolve_map(
     if allies is None or enemies is None or episode_limit is None:
         raise ValueError("a custom map needs allies, enemies and episode_limit")
     return "custom", _expand(allies, "allies"), _expand(enemies, "enemies"), int(episode_limit)
+
+
+def square_block(radius: np.ndarray, x: float, y: float, facing: float) -> np.ndarray:
+    """An army's start positions `(n, 2)` around (x, y), facing +x (facing=1) or -x (-1), as
+    SMAClite lays out SMAC's maps: a square block of touching units, ceil(sqrt(n)) per column
+    (spaced by the largest unit). Units fill it in the map's order from the back, so the types
+    listed first (stalkers, colossi, medivacs) stand behind the others; each column is centred."""
+    n = len(radius)
+    side = math.ceil(math.sqrt(n))
+    n_cols = math.ceil(n / side)
+    size = 2.0 * float(radius.max())
+    xy = np.empty((n, 2))
+    for i in range(n):
+        k = n - 1 - i  # place in the block counted from the front
+        col, row = divmod(k, side)
+        in_col = min(side, n - col * side)
+        xy[i] = (x + facing * (0.5 * (n_cols - 1) - col) * size, y + (row - 0.5 * (in_col - 1)) * size)
+    return xy
 
 
 class CombatEnv(ParallelEnv):
@@ -259,6 +278,7 @@ class CombatEnv(ParallelEnv):
         self._action_space = spaces.Discrete(self.n_actions)
 
         self._stats = self._stat_table(allies + enemies, map_types)
+        self._set_start_positions()
         self._units = np.zeros((self.n_allies + self.n_enemies, K.N_COLUMNS))
         self._last_actions = np.zeros((self.n_allies, self.n_actions), np.float32)
         self._masks = np.zeros((self.n_allies, self.n_actions), np.int8)
@@ -294,11 +314,9 @@ class CombatEnv(ParallelEnv):
             self._rng = np.random.default_rng(seed)
         units = self._units
         units[:] = self._stats
-        cy = 0.5 * ARENA_SIZE
-        ally_x = 0.5 * (ARENA_SIZE - START_GAP)
-        ally_xy = self._formation(self.n_allies, ally_x, cy, -1.0)
-        enemy_xy = self._formation(self.n_enemies, ally_x + START_GAP, cy, 1.0)
-        units[:, K.X:K.Y + 1] = np.concatenate([ally_xy, enemy_xy])
+        for army in (units[: self.n_allies], units[self.n_allies :]):
+            army[:, K.Y] += self._rng.uniform(-ARMY_JITTER, ARMY_JITTER)
+            army[:, K.X:K.Y + 1] += self._rng.uniform(-UNIT_JITTER, UNIT_JITTER, (len(army), 2))
         units[:, K.HP] = units[:, K.HP_MAX]
         units[:, K.SHIELD] = units[:, K.SHIELD_MAX]
         units[:, K.ENERGY] = np.where(units[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
@@ -308,8 +326,8 @@ class CombatEnv(ParallelEnv):
         units[:, K.ORDER] = K.STOP
         enemies = units[self.n_allies:]
         enemies[:, K.ORDER] = K.ATTACK_MOVE
-        enemies[:, K.GOAL_X] = ally_xy[:, 0].mean()
-        enemies[:, K.GOAL_Y] = ally_xy[:, 1].mean()
+        enemies[:, K.GOAL_X] = units[: self.n_allies, K.X].mean()
+        enemies[:, K.GOAL_Y] = units[: self.n_allies, K.Y].mean()
         self._last_actions[:] = 0.0
         self._raw_orders.clear()
         self._steps = 0
@@ -485,17 +503,13 @@ class CombatEnv(ParallelEnv):
                 acts[i] = 0 if masks[i, 0] else _STOP
         return -1
 
-    def _formation(self, n: int, x: float, y: float, backward: float) -> np.ndarray:
-        """Columns of up to FORMATION_ROWS units around (x, y), extending away from the enemy;
-        the army's y and every unit get uniform jitter."""
-        i = np.arange(n)
-        rows = min(n, FORMATION_ROWS)
-        n_cols = (n + FORMATION_ROWS - 1) // FORMATION_ROWS
-        col = i // FORMATION_ROWS
-        xs = x + backward * (col - 0.5 * (n_cols - 1)) * FORMATION_SPACING
-        ys = y + (i % FORMATION_ROWS - 0.5 * (rows - 1)) * FORMATION_SPACING
-        ys = ys + self._rng.uniform(-ARMY_JITTER, ARMY_JITTER)
-        return np.stack([xs, ys], axis=1) + self._rng.uniform(-UNIT_JITTER, UNIT_JITTER, (n, 2))
+    def _set_start_positions(self) -> None:
+        """The start positions before jitter live in the stat table's X, Y columns, so that a
+        reset copies them with the stats (the vectorised env reads them from there too)."""
+        n, stats = self.n_allies, self._stats
+        ally_x = 0.5 * (ARENA_SIZE - START_GAP)
+        stats[:n, K.X:K.Y + 1] = square_block(stats[:n, K.RADIUS], ally_x, 0.5 * ARENA_SIZE, 1.0)
+        stats[n:, K.X:K.Y + 1] = square_block(stats[n:, K.RADIUS], ally_x + START_GAP, 0.5 * ARENA_SIZE, -1.0)
 
     def _stat_table(self, names: list[str], map_types: list[str]) -> np.ndarray:
         table = np.zeros((len(names), K.N_COLUMNS))
@@ -541,6 +555,8 @@ class CombatEnv(ParallelEnv):
             if table.shape[1] < K.N_COLUMNS:
                 pad = np.full((table.shape[0], K.N_COLUMNS - table.shape[1]), -1.0)
                 setattr(self, name, np.concatenate([table, pad], axis=1))
+        if not self._stats[:, K.X].any():  # pickled before the start positions joined the table
+            self._set_start_positions()
 
 
 # --- drawing (Pillow, which imageio depends on) --------------------------------------------------

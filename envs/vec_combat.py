@@ -51,7 +51,6 @@ class VecCombatEnv(VecEnv):
         super().__init__(num_envs, array_env.observation_space, array_env.action_space)
         n, n_units = env.n_allies, env.n_allies + env.n_enemies
         self.possible_agents = list(env.possible_agents)
-        ally_x = 0.5 * (combat.ARENA_SIZE - combat.START_GAP)
         self._config = VK.Config(
             n_allies=int(n),
             ally_shield_bits=int(env.ally_shield_bits),
@@ -66,11 +65,6 @@ class VecCombatEnv(VecEnv):
             episode_limit=int(env.episode_limit),
             replace_illegal=env.illegal_action == "noop",
             compensated_sum=sys.version_info >= (3, 12),
-            ally_x=float(ally_x),
-            enemy_x=float(ally_x + combat.START_GAP),
-            centre_y=float(0.5 * combat.ARENA_SIZE),
-            spacing=float(combat.FORMATION_SPACING),
-            rows=int(combat.FORMATION_ROWS),
             army_jitter=float(combat.ARMY_JITTER),
             unit_jitter=float(combat.UNIT_JITTER),
         )

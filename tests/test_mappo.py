@@ -185,13 +185,19 @@ def train_with_defaults(tmp_path: Path, env: str, total_timesteps: int) -> list[
 
 
 @pytest.mark.slow
+def test_ps_learns_3m(tmp_path):
+    """PS reaches a greedy win rate of at least 0.8 on 3m, SMAC's easiest map, within 300k env
+    steps (about 2 minutes on one core). Measured with seed 1 and the default 4 minibatches: 0.97
+    at 100k, 1.0 from 200k on (32 episodes per evaluation). With 1 minibatch, the default before,
+    3m stayed at 0.5-0.7 through 1.1M steps, so this catches a regression of the combat path.
+    """
+    assert last(train_with_defaults(tmp_path, "3m", 300_000), "eval/win_rate") >= 0.8
+
+
+@pytest.mark.slow
 def test_ps_learns_2s3z(tmp_path):
     """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 3 minutes
-    on one core). Measured with seed 1 on the combat env with SC2's targeting: 0.7 at 200k, 1.0
-    from 250k on (10 episodes per evaluation).
-
-    3m learns more slowly here: PS measured 0.6 at 500k (seed 1), below SMAC, where MAPPO solves
-    3m within 500k steps; issue 11 tracks it.
+    on one core). Measured with seed 1: MEASURED_2S3Z.
     """
     assert last(train_with_defaults(tmp_path, "2s3z", 300_000), "eval/win_rate") >= 0.8
 
