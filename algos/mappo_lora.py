@@ -33,7 +33,8 @@ Implementation details (the numbers mark the code below):
  [7] Recurrent training on chunks of `chunk_len` steps starting from the stored hidden states.
  [8] Clipped surrogate + entropy bonus; value loss max(huber(R - v), huber(R - v_clipped)) on
      normalised returns; separate Adam optimisers and separate grad-norm clipping for actor/critic.
- [9] LoRASA switch: at `switch_step` the actor backbone is frozen and per-agent adapters are added
+ [9] LoRASA switch: at `switch_step` (with `auto`: after the eval where sb3_lorasa/switch.py's
+     rule fires) the actor backbone is frozen and per-agent adapters are added
      (B = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
      trains only the adapters, while the critic and the value normaliser carry on. Each agent's
      adapters get gradients only from that agent's samples, because the agent axis is kept.
@@ -113,6 +114,7 @@ from sb3_lorasa.common import (
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+from sb3_lorasa.switch import switch_due, switch_metric
 
 ALGO = "mappo"
 
@@ -167,9 +169,11 @@ class Args:
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
     lora_learning_rate: float = 3e-4
     """Adam learning rate of the adapters in phase 2 (the paper's PS+LoRA runs use 3e-4)"""
-    switch_step: int | None = None
+    switch_step: int | Literal["auto"] | None = None
     """env step at which PS pretraining stops and adapter fine-tuning starts (default: the paper's
-    switch point as a fraction of its budget, times --total-timesteps, but at least 30%)"""
+    switch point as a fraction of its budget, times --total-timesteps, but at least 30%); auto:
+    after the first eval where the smoothed eval metric stands at >= 80% of its best gain so far and
+    its recent slope is <= half its steepest, between 10% and 70% of the budget (sb3_lorasa/switch.py)"""
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
     pretrained: str | None = None
@@ -296,8 +300,12 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         ),
         (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1, "--gamma and --gae-lambda must lie in [0, 1]"),
         (
-            args.rank == 0 or 0 <= args.switch_step < args.total_timesteps,
+            args.rank == 0 or args.switch_step == "auto" or 0 <= args.switch_step < args.total_timesteps,
             f"--switch-step ({args.switch_step}) must lie in [0, --total-timesteps ({args.total_timesteps}))",
+        ),
+        (
+            args.rank == 0 or args.switch_step != "auto" or args.eval_interval > 0,
+            "--switch-step auto decides on the evals: it needs --eval-interval > 0",
         ),
         (args.pretrained is None or args.rank > 0, "--pretrained needs --rank > 0 (it starts the LoRA phase)"),
         (
@@ -406,6 +414,7 @@ def main(args: Args) -> Path:
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
     phase, global_step, iteration = 1, 0, 0
+    evals: list[tuple[int, float]] = []  # phase-1 (step, metric), for --switch-step auto
 
     def start_lora_phase(probe_obs: torch.Tensor, probe_hidden: torch.Tensor) -> float:
         """[9] Freeze the backbone, add per-agent adapters, optimise only them. Returns the max
@@ -445,6 +454,7 @@ def main(args: Args) -> Path:
         actor_optimizer.load_state_dict(backbone["actor_optimizer"])
         critic_optimizer.load_state_dict(backbone["critic_optimizer"])
         phase, global_step, iteration = backbone["phase"], backbone["global_step"], backbone["iteration"]
+        evals = [tuple(e) for e in backbone.get("evals", [])]
         set_rng_state(backbone["rng"])
     else:
         run_name = args.run_name or f"{args.env}__{ALGO}__{method_name(args)}__{args.seed}__{int(time.time())}"
@@ -502,6 +512,7 @@ def main(args: Args) -> Path:
             "phase": phase,
             "global_step": final_step,
             "iteration": iteration,
+            "evals": evals,
             "rng": rng_state(),
             "lora": {"rank": args.rank, "alpha": args.lora_alpha, "layers": list(args.lora_layers)},
         }
@@ -530,7 +541,7 @@ def main(args: Args) -> Path:
     with GracefulInterrupt() as interrupt:
         while global_step < args.total_timesteps and not interrupt.requested:
             iteration_start = time.perf_counter()
-            if phase == 1 and args.rank > 0 and global_step >= args.switch_step:
+            if phase == 1 and args.rank > 0 and switch_due(args.switch_step, global_step, evals, args.total_timesteps):
                 diff = start_lora_phase(torch.as_tensor(next_obs["obs"], device=device), hidden)
                 logger.record("lora/switch_max_output_diff", diff)
                 tqdm.write(
@@ -683,6 +694,8 @@ def main(args: Args) -> Path:
                 result = evaluate(actor, eval_env, spec, args.eval_episodes, args.seed + 10_000, device)
                 for key, value in result.items():
                     logger.record(f"eval/{key}", value)
+                if phase == 1:
+                    evals.append((global_step, switch_metric(result)))
                 tqdm.write(f"step {global_step}: eval " + ", ".join(f"{k} {v:.3f}" for k, v in result.items()))
                 next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
             logger.dump(global_step)

@@ -10,7 +10,8 @@ Each cell is `python algos/<algo>_lora.py --env ENV --seed S --total-timesteps B
 scripts' default hyperparameters plus `--extra-flags`. The default budget B is the scripts' own
 default: 1M env steps on MaMuJoCo, 500k on combat maps. Runs live in
 `<runs-dir>/<env>__<algo>__<method>__<seed>__<B/1000>k`. Finished runs are reused, and unfinished
-ones are resumed, so an interrupted grid picks up where it stopped.
+ones are resumed, so an interrupted grid picks up where it stopped (`benchmarks/grid.py` runs the
+cells; `benchmarks/reproduce.py` runs the paper's grids on the same machinery).
 
 The LoRA methods follow the paper's two-step recipe when their base method is in the grid: the
 base run (PS for PS+LoRA, SePS for SePS+LoRA) first trains to the scripts' default switch step and
@@ -25,10 +26,7 @@ on MaMuJoCo, win rate on combat maps, as mean +- std over seeds followed by each
 from __future__ import annotations
 
 import argparse
-import csv
 import shlex
-import shutil
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -36,141 +34,36 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grid  # noqa: E402  (benchmarks/grid.py: cells, run plans, the two-step pairs)
+from grid import KEEP_SWITCH, METHODS, commands, metric, run_dir  # noqa: E402, F401  (the grid API, here too)
 
-from _scripts import load_script  # noqa: E402  (the scripts are files, not an installed package)
-
-import envs  # noqa: E402  (after the path set-up, for a source checkout)
-from sb3_lorasa.common import find_checkpoint  # noqa: E402
+import envs  # noqa: E402
 
 MAMUJOCO_ENVS = ["halfcheetah2x3", "walker3x2", "ant4x2"]
 DEFAULT_BUDGET = {True: 1_000_000, False: 500_000}  # the scripts' defaults, by `envs.is_mamujoco`
-METHODS = {  # name -> extra flags
-    "ps": [],
-    "ps+lora": ["--rank", "8"],
-    "nps": ["--sharing", "nps"],
-    "mtl": ["--sharing", "mtl"],
-    "seps": ["--sharing", "seps"],
-    "seps+lora": ["--sharing", "seps", "--rank", "8"],
-}
 
 
 def budget_of(env: str, total_timesteps: int | None) -> int:
     return total_timesteps or DEFAULT_BUDGET[envs.is_mamujoco(env)]
 
 
-def switch_step(algo: str, env: str, budget: int) -> int:
-    """The training script's default switch step."""
-    return load_script(f"{algo}_lora").default_switch_step(env, budget)
-
-
-def run_dir(runs_dir: Path, algo: str, env: str, method: str, seed: int, budget: int) -> Path:
-    return runs_dir / f"{env}__{algo}__{method}__{seed}__{budget // 1000}k"
-
-
-def switch_checkpoint(path: Path) -> Path | None:
-    """The checkpoint a base run kept at its switch step, `switch_<step>/` in its folder."""
-    kept = sorted(path.glob("switch_*"))
-    return kept[0] if kept else None
-
-
-def step_of(checkpoint: Path) -> int:
-    return int(checkpoint.name.rsplit("_", 1)[1])
-
-
-class Cell:
-    """One run of the grid: its folder and, in a two-step pair, its base run."""
+class Cell(grid.Cell):
+    """A cell of this grid: the scripts' default switch step and eval interval."""
 
     def __init__(self, opts: argparse.Namespace, algo: str, env: str, method: str, seed: int) -> None:
-        self.algo, self.env, self.method, self.seed = algo, env, method, seed
-        self.budget = budget_of(env, opts.total_timesteps)
-        self.path = run_dir(opts.runs_dir, algo, env, method, seed, self.budget)
-        base = method.removesuffix("+lora")
-        paired = base != method and base in opts.methods
-        self.base = run_dir(opts.runs_dir, algo, env, base, seed, self.budget) if paired else None
-        self.keeps_switch = method + "+lora" in opts.methods  # a LoRA run will start from this run's switch
-        self.switch = switch_step(algo, env, self.budget)
-
-    def offset(self) -> int:
-        """Env steps before the run's own counter: the base run's switch step for a paired LoRA run."""
-        start = switch_checkpoint(self.base) if self.base is not None else None
-        return step_of(start) if start is not None else 0
-
-    def curve(self) -> list[dict[str, float]]:
-        """Every evaluation of the run, in total env steps; a paired LoRA run's curve starts with
-        its base run's evaluation at the switch step, the policy it starts from."""
-        offset = self.offset()
-        start = [row for row in read_curve(self.base) if row["step"] == offset] if offset else []
-        return start + read_curve(self.path, offset)
-
-    def final(self) -> dict[str, float] | None:
-        """The last evaluation, if the run reached its budget."""
-        curve = self.curve() if (self.path / "checkpoints" / "latest").exists() else []
-        return curve[-1] if curve and curve[-1]["step"] >= self.budget else None
-
-
-def read_curve(path: Path, offset: int = 0) -> list[dict[str, float]]:
-    """The evaluations of a run folder in step order (plus `offset`), across its resumed CSV files."""
-
-    def started_at(csv_path: Path) -> int:  # progress.csv, then progress_resumed_at_<step>.csv
-        return int(csv_path.stem.rsplit("_", 1)[1]) if "resumed" in csv_path.stem else 0
-
-    rows = []
-    for csv_path in sorted(path.glob("progress*.csv"), key=started_at):
-        with open(csv_path) as f:
-            for row in csv.DictReader(f):
-                if row.get("eval/episodic_return"):
-                    entry = {k.split("/")[1]: float(v) for k, v in row.items() if k.startswith("eval/") and v}
-                    rows.append({"step": float(row["time/total_timesteps"]) + offset, **entry})
-    return rows
-
-
-KEEP_SWITCH = "keep the switch checkpoint"
-
-
-def commands(cell: Cell, runs_dir: Path, extra: list[str]) -> list[list[str] | str]:
-    """What brings the run from where it stands to its budget."""
-    script = [sys.executable, str(ROOT / "algos" / f"{cell.algo}_lora.py"), "--no-progress-bar"]
-    fresh = [*script, "--env", cell.env, "--seed", str(cell.seed), "--runs-dir", str(runs_dir),
-             "--run-name", cell.path.name, *METHODS[cell.method], *extra]
-    started = (cell.path / "checkpoints" / "latest").exists()
-    own_budget = cell.budget - cell.offset()
-
-    def resume(total: int) -> list[str]:
-        return [*script, "--resume", str(cell.path), "--total-timesteps", str(total)]
-
-    if cell.base is not None:
-        pretrained = ["--pretrained", str(switch_checkpoint(cell.base))]
-        return [resume(own_budget) if started else [*fresh, "--total-timesteps", str(own_budget), *pretrained]]
-    if not cell.keeps_switch or switch_checkpoint(cell.path) is not None:
-        return [resume(own_budget) if started else [*fresh, "--total-timesteps", str(own_budget)]]
-    first = resume(cell.switch) if started else [*fresh, "--total-timesteps", str(cell.switch)]
-    return [first, KEEP_SWITCH, resume(own_budget)]
+        budget = budget_of(env, opts.total_timesteps)
+        super().__init__(opts.runs_dir, algo, env, method, seed, budget, opts.methods)
 
 
 def run(cell: Cell, runs_dir: Path, extra: list[str]) -> None:
     if cell.final() is not None:
         return
-    while cell.base is not None and switch_checkpoint(cell.base) is None:
+    while cell.base is not None and cell.start() is None:
         time.sleep(10)  # a paired LoRA run starts from its base run's switch checkpoint
     log = runs_dir / f"{cell.path.name}.log"
-    ok = True
-    with open(log, "a") as out:
-        for cmd in commands(cell, runs_dir, extra):
-            if cmd == KEEP_SWITCH:
-                saved = find_checkpoint(cell.path)  # the first leg's last checkpoint: at the switch step
-                if switch_checkpoint(cell.path) is None:
-                    shutil.copytree(saved, cell.path / f"switch_{step_of(saved)}")
-            elif subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT).returncode != 0:
-                ok = False
-                break
+    ok = grid.run_cell(cell, runs_dir, extra, log)
     print(f"{'ok ' if ok else 'FAILED'} {cell.path.name} (log: {log})", flush=True)
-
-
-def metric(env: str) -> str:
-    return "episodic_return" if envs.is_mamujoco(env) else "win_rate"
 
 
 def table(opts: argparse.Namespace) -> str:
