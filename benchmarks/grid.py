@@ -55,6 +55,7 @@ METHODS = {
     "seps": Method(("--sharing", "seps")),
     "seps+lora": Method(("--sharing", "seps", "--rank", "8"), base="seps"),
 }
+DEFAULT_BUDGET = {True: 1_000_000, False: 500_000}  # the scripts' defaults, by `envs.is_mamujoco`
 KEEP_SWITCH = "keep the switch checkpoint"
 CHECK_AUTO = "keep the checkpoint if the auto switch fires"
 

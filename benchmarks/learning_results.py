@@ -36,12 +36,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py: cells, run plans, the two-step pairs)
-from grid import KEEP_SWITCH, METHODS, commands, metric, run_dir  # noqa: E402, F401  (the grid API, here too)
+from grid import DEFAULT_BUDGET, KEEP_SWITCH, METHODS, commands, metric, run_dir  # noqa: E402, F401  (the grid API, here too)
 
 import envs  # noqa: E402
 
 MAMUJOCO_ENVS = ["halfcheetah2x3", "walker3x2", "ant4x2"]
-DEFAULT_BUDGET = {True: 1_000_000, False: 500_000}  # the scripts' defaults, by `envs.is_mamujoco`
 
 
 def budget_of(env: str, total_timesteps: int | None) -> int:

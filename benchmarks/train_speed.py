@@ -31,8 +31,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _scripts import load_script  # noqa: E402
 
+from sb3_lorasa.analysis import actor_sizes  # noqa: E402
 from sb3_lorasa.common import EnvSpec, make_array_env, make_vec_env  # noqa: E402
-from sb3_lorasa.lora import add_lora, count_parameters, merge_lora  # noqa: E402
+from sb3_lorasa.lora import add_lora, merge_lora  # noqa: E402
 from sb3_lorasa.networks import RecurrentActor  # noqa: E402
 
 mappo = load_script("mappo_lora")
@@ -93,24 +94,6 @@ def inference_ms(actor: RecurrentActor, num_envs: int, repeats: int) -> float:
                 actor(obs, hidden, starts)
             times.append((time.perf_counter() - t0) * 10)  # ms per call
     return statistics.median(times)
-
-
-def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tuple[int, int]]:
-    """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor."""
-    sizes = {}
-    for method, sharing, lora in [
-        ("PS", "ps", False),
-        ("NPS", "nps", False),
-        ("MTL", "mtl", False),
-        ("SePS", "seps", False),
-        ("PS+LoRA", "ps", True),
-        ("SePS+LoRA", "seps", True),
-    ]:
-        actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, 64, sharing, clusters)
-        if lora:
-            add_lora(actor, rank)
-        sizes[method] = (count_parameters(actor), count_parameters(actor, trainable_only=True))
-    return sizes
 
 
 def main() -> None:

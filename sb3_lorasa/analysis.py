@@ -4,6 +4,7 @@
     layer_norms(actor)                                # Frobenius norms per layer (shared, merged, delta)
     sparsity_comparison(actor)                        # % of |weights| >= 100 thresholds, shared vs delta
     action_distances(actor, "3m", episodes=10)        # (N, N) Wasserstein distances between agents
+    actor_sizes(spec, rank=8, clusters=[0, 0, 1])     # (total, trainable) actor parameters per method
 
 Notation: for an adaptable layer (`AgentLinear`, the GRU projections included) agent i uses
 `W_i' = W[g(i)] + dW_i` with `dW_i = (alpha / r) B_i A_i` (`AgentLinear.delta_weight`). Under PS
@@ -24,7 +25,7 @@ from scipy.stats import wasserstein_distance
 
 import envs
 from sb3_lorasa.common import EnvSpec, load_backbone, load_checkpoint, make_array_env, policy_step
-from sb3_lorasa.lora import AgentLinear, agent_layers, load_lora_state_dict, merge_lora
+from sb3_lorasa.lora import AgentLinear, add_lora, agent_layers, count_parameters, load_lora_state_dict, merge_lora
 from sb3_lorasa.networks import RecurrentActor
 
 __all__ = [
@@ -272,3 +273,24 @@ def action_distances(
     Continuous: the mean over action dimensions of the per-dimension distances.
     """
     return pairwise_wasserstein(collect_actions(actor, env, episodes, seed, deterministic, max_steps))
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameter counts (the paper's Figure 3 (1))
+# ----------------------------------------------------------------------------------------------
+def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tuple[int, int]]:
+    """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor."""
+    sizes = {}
+    for method, sharing, lora in [
+        ("PS", "ps", False),
+        ("NPS", "nps", False),
+        ("MTL", "mtl", False),
+        ("SePS", "seps", False),
+        ("PS+LoRA", "ps", True),
+        ("SePS+LoRA", "seps", True),
+    ]:
+        actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, 64, sharing, clusters)
+        if lora:
+            add_lora(actor, rank)
+        sizes[method] = (count_parameters(actor), count_parameters(actor, trainable_only=True))
+    return sizes

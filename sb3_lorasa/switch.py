@@ -15,8 +15,9 @@ and the rule switches after eval k when s_k >= min_fraction * budget and both
     slowing:    slope_k <= slope_fraction * max_{j<=k} slope_j, with that peak slope > 0
 
 hold, or in any case at the first eval at or past max_fraction * budget, so the adapters keep some
-budget (a run's --total-timesteps; for `benchmarks/reproduce.py`, the cell's budget). "Slowing" means learning has dropped to a fraction of its fastest pace: past the steep part
-of the curve, before it goes flat. On a logistic learning curve, a slope at half its peak is where
+budget (the budget is a run's --total-timesteps; for `benchmarks/reproduce.py`, the cell's budget).
+"Slowing" means learning has dropped to a fraction of its fastest pace: past the steep part of the
+curve, before it goes flat. On a logistic learning curve, a slope at half its peak is where
 the curve stands at 85% of its final level; the fitted slope lags by about (window - 1) / 2 evals.
 
 The defaults (share 0.8, slope fraction 0.5, window 4, between 10% and 70% of the budget) are a
@@ -62,7 +63,8 @@ class AutoSwitch:
         ends = range(self.window, len(s) + 1)  # each line fits evals end - window .. end - 1
         fits = [np.polyfit(s[end - self.window : end], v[end - self.window : end], 1) for end in ends]
         slopes = np.array([slope for slope, _ in fits])
-        gains = np.array([slope * s[end - 1] + intercept for (slope, intercept), end in zip(fits, ends)]) - v[0]
+        levels = np.array([slope * s[end - 1] + intercept for (slope, intercept), end in zip(fits, ends, strict=True)])
+        gains = levels - v[0]
         competent = gains[-1] > 0 and gains[-1] >= self.share * gains.max()
         slowing = slopes.max() > 0 and slopes[-1] <= self.slope_fraction * slopes.max()
         return bool(competent and slowing)

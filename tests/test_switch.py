@@ -57,7 +57,7 @@ def test_noisy_curves_switch_inside_the_allowed_range(seed):
 def test_online_decisions_equal_the_offline_first_switch():
     curve = 1000 * logistic(0.3, 0.1) + np.random.default_rng(7).normal(0, 50, STEPS.size)
     evals = []
-    for step, value in zip(STEPS, curve):
+    for step, value in zip(STEPS, curve, strict=True):
         evals.append((step, value))
         if switch_due("auto", step, evals, BUDGET):
             break

@@ -1,0 +1,390 @@
+"""Aggregate a grid of benchmarks/reproduce.py with rliable, draw the figures, print the claims table.
+
+Reads only the results on disk: `marl_eval.json` and `cell.json` in each run folder (and, for the
+policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
+
+    marl_eval.json        every cell merged, in marl-eval's layout
+    aggregate.md          per env and method: seeds, IQM and mean of the score with 95% CIs, final eval
+    claims.md             each paper claim, what we measured with its CI, and a verdict
+    learning_curves.png   per env: IQM over seeds at each eval step with a 95% CI band, one line per method
+    aggregate_scores.png  per env: IQM and mean of the score with 95% CIs
+    params_vs_agents.png  trainable actor parameters against the number of agents (paper Fig. 3)
+    training_sps.png      median training env steps per second of each method
+    ablation_*.png        score against rank / switch point / adapted layers, where the grid has them
+    policy_<env>.png      one PS+LoRA actor: Wasserstein distances between agents, sparsity, layer norms
+
+The score of a run is the mean of its last 4 evals (`score`). CIs are percentile
+stratified-bootstrap intervals over seeds (rliable). A verdict compares two methods by the
+probability of improvement P(X > Y) over their seeds, with its 95% CI:
+  "X beats Y":          reproduced if the CI lies above 0.5, not reproduced if below, else inconclusive;
+  "X is close to Y":    not reproduced if the CI lies below 0.5, reproduced if its lower end is at
+                        least 0.3 (Y wins at most 70% of the seed pairs), else inconclusive.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CLOSE = 0.3  # "X is close to Y": the lower end of the CI of P(X > Y) is at least this
+SCORE_EVALS = 4
+
+
+def score(values: list[float]) -> float:
+    """The score of a run: the mean of its last SCORE_EVALS evals (the last 20% of a 20-eval run)."""
+    return float(np.mean(values[-SCORE_EVALS:]))
+
+
+@dataclass
+class Run:
+    algo: str
+    env: str
+    method: str
+    seed: int
+    steps: np.ndarray
+    values: np.ndarray
+    meta: dict
+
+    @property
+    def score(self) -> float:
+        return score(list(self.values))
+
+
+def load(cells) -> tuple[list[Run], dict]:
+    """The finished cells' curves (the grid's metric) and their merged marl-eval record."""
+    runs, merged = [], {}
+    for cell in cells:
+        path = cell.path / "marl_eval.json"
+        if not path.exists():
+            continue
+        record = json.loads(path.read_text())
+        meta = json.loads((cell.path / "cell.json").read_text())
+        (family, tasks), = record.items()
+        (_, algos), = tasks.items()
+        (_, seeds), = algos.items()
+        (_, steps), = seeds.items()
+        key = "return" if meta["metric"] == "episodic_return" else "win_rate"
+        rows = [v for k, v in steps.items() if k.startswith("step_")]
+        runs.append(Run(cell.algo, cell.env, cell.method, cell.seed, np.array([r["step_count"] for r in rows]),
+                        np.array([np.mean(r[key]) for r in rows]), meta))
+        for env, by_algo in tasks.items():
+            for algo, by_seed in by_algo.items():
+                merged.setdefault(family, {}).setdefault(env, {}).setdefault(algo, {}).update(by_seed)
+    return runs, merged
+
+
+def _interval(score_dict: dict, func, reps: int) -> dict[str, tuple]:
+    from rliable import library
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arch's RandomState notice
+        point, ci = library.get_interval_estimates(score_dict, func, reps=reps,
+                                                   random_state=np.random.RandomState(0))
+    return {k: (point[k], ci[k][0], ci[k][1]) for k in point}
+
+
+def scores(runs: list[Run]) -> dict[tuple[str, str], dict[str, np.ndarray]]:
+    """{(algo, env): {method: scores over seeds}}."""
+    out: dict = defaultdict(dict)
+    for run in sorted(runs, key=lambda r: r.seed):
+        out[run.algo, run.env].setdefault(run.method, [])
+        out[run.algo, run.env][run.method].append(run.score)
+    return {k: {m: np.array(v) for m, v in d.items()} for k, d in out.items()}
+
+
+def aggregate(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, dict]]:
+    """IQM and mean with 95% CIs per (algo, env) and method."""
+    from rliable import metrics
+
+    out = {}
+    for key, by_method in scores(runs).items():
+        est = _interval({m: s[:, None] for m, s in by_method.items()},
+                        lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]), reps)
+        out[key] = {m: {"n": len(by_method[m]), "iqm": tuple(float(x[0]) for x in est[m]),
+                        "mean": tuple(float(x[1]) for x in est[m])} for m in by_method}
+    return out
+
+
+def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, float]:
+    """P(X > Y) over the seeds of two methods, with its 95% CI."""
+    from rliable import metrics
+
+    (est,) = _interval({"x,y": [x[:, None], y[:, None]]},
+                       lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps).values()
+    return tuple(float(v[0]) for v in est)
+
+
+def curves(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, tuple]]:
+    """{(algo, env): {method: (steps, IQM, lower, upper)}} at the eval steps all seeds have."""
+    from rliable import metrics
+
+    grouped: dict = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        grouped[run.algo, run.env][run.method].append(run)
+    out: dict = defaultdict(dict)
+    for key, by_method in grouped.items():
+        for method, group in by_method.items():
+            interval = group[0].meta["eval_interval"]
+            aligned = []  # eval steps land within one iteration of a multiple of the interval
+            for r in group:
+                grid_steps = np.round(r.steps / interval).astype(int) * interval
+                order = np.argsort(-np.abs(r.steps - grid_steps), kind="stable")  # the closest eval wins a tie
+                aligned.append({grid_steps[i]: r.values[i] for i in order})
+            steps = sorted(set.intersection(*(set(a) for a in aligned)))
+            table = np.array([[a[s] for s in steps] for a in aligned])[:, None, :]
+            (est,) = _interval({method: table}, lambda t: np.array(
+                [metrics.aggregate_iqm(t[..., j]) for j in range(t.shape[-1])]), max(reps // 20, 200)).values()
+            out[key][method] = (np.array(steps), *est)
+    return out
+
+
+# ---- Claims ------------------------------------------------------------------------------------------
+def beats(p: tuple[float, float, float]) -> str:
+    return "reproduced" if p[1] > 0.5 else "not reproduced" if p[2] < 0.5 else "inconclusive"
+
+
+def close(p: tuple[float, float, float]) -> str:
+    return "not reproduced" if p[2] < 0.5 else "reproduced" if p[1] >= CLOSE else "inconclusive"
+
+
+def combine(verdicts: list[str]) -> str:
+    if "not reproduced" in verdicts:
+        return "not reproduced"
+    return "reproduced" if verdicts and all(v == "reproduced" for v in verdicts) else "inconclusive"
+
+
+def fmt(x: tuple[float, float, float], digits: int = 2) -> str:
+    return f"{x[0]:.{digits}f} [{x[1]:.{digits}f}, {x[2]:.{digits}f}]"
+
+
+def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) -> str:
+    """The claims table; `ablations` names the methods of the rank, switch and layer grids
+    (`{"ranks": {rank: method}, "switch": {fraction or "auto": method}, "layers": {label: method}}`)."""
+    by_key = scores(runs)
+    params = {(r.env, r.method): r.meta["actor_trainable"] for r in runs}
+    lines = ["| claim | algo / env | measured (P(X > Y) with 95% CI over seeds) | verdict |", "|---|---|---|---|"]
+
+    def compare(claim: str, key: tuple, pairs: list[tuple[str, str]], rule, note: str = "") -> None:
+        have = by_key.get(key, {})
+        if not all(x in have and y in have for x, y in pairs):
+            return
+        probs = [improvement(have[x], have[y], reps) for x, y in pairs]
+        measured = "; ".join(f"P({x} > {y}) = {fmt(p)}" for (x, y), p in zip(pairs, probs, strict=True))
+        lines.append(f"| {claim} | {key[0]} / {key[1]} | {measured}{note} | {combine([rule(p) for p in probs])} |")
+
+    for key in sorted(by_key):
+        env = key[1]
+        compare("PS+LoRA beats PS", key, [("ps+lora", "ps")], beats)
+        if params.get((env, "ps+lora")) and params.get((env, "nps")):
+            ratio = params[env, "ps+lora"] / params[env, "nps"]
+            note = f"; trainable actor parameters {ratio:.2f}x NPS's"
+            compare("PS+LoRA is close to NPS with fewer parameters", key, [("ps+lora", "nps")],
+                    (lambda p, r=ratio: close(p) if r < 1 else "not reproduced"), note)
+        ranks = [m for r, m in ablations["ranks"].items() if r != 8]
+        compare("r = 8 is a good default (close to every other rank)", key, [("ps+lora", m) for m in ranks], close)
+        switches = ablations["switch"]
+        compare("an early switch hurts (auto beats 10%)", key, [(switches["auto"], switches[0.1])], beats)
+        compare("a competent switch helps (PS+LoRA at auto beats PS)", key, [(switches["auto"], "ps")], beats)
+        fixed = [m for s, m in switches.items() if s != "auto" and m in by_key[key]]
+        if fixed and switches["auto"] in by_key[key]:
+            best = max(fixed, key=lambda m: agg[key][m]["iqm"][0])
+            compare(f"auto is as good as the best fixed switch ({best})", key, [(switches["auto"], best)], close)
+        others = [m for m in ablations["layers"].values() if m != "ps+lora"]
+        compare("all-layer placement is best", key, [("ps+lora", m) for m in others], beats)
+    if len(lines) == 2:
+        lines.append("| (no claim has both of its methods in these results) | | | |")
+    return "\n".join(lines)
+
+
+def aggregate_table(runs: list[Run], agg: dict) -> str:
+    finals: dict = defaultdict(list)
+    for run in runs:
+        finals[run.algo, run.env, run.method].append(run.values[-1])
+    lines = ["| algo | env | method | seeds | IQM score [95% CI] | mean score [95% CI] | final eval (mean) |",
+             "|---|---|---|---:|---|---|---:|"]
+    for (algo, env), by_method in sorted(agg.items()):
+        digits = 2 if max(abs(v["iqm"][0]) for v in by_method.values()) < 10 else 0
+        for method, v in by_method.items():
+            final = float(np.mean(finals[algo, env, method]))
+            lines.append(f"| {algo} | {env} | {method} | {v['n']} | {fmt(v['iqm'], digits)} | "
+                         f"{fmt(v['mean'], digits)} | {final:.{digits}f} |")
+    return "\n".join(lines)
+
+
+# ---- Figures -----------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _panels(plt, n: int, width: float = 4.5, height: float = 3.4):
+    fig, axes = plt.subplots(1, n, figsize=(width * n, height), squeeze=False)
+    return fig, axes[0]
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_curves(runs: list[Run], reps: int, path: Path) -> Path:
+    plt = _pyplot()
+    curve = curves(runs, reps)
+    fig, axes = _panels(plt, len(curve))
+    for ax, ((algo, env), by_method) in zip(axes, sorted(curve.items()), strict=True):
+        for method, (steps, iqm, lo, hi) in by_method.items():
+            (line,) = ax.plot(steps / 1e3, iqm, label=method)
+            ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
+        metric = runs[[r.env for r in runs].index(env)].meta["metric"].replace("_", " ")
+        ax.set(title=f"{env} ({algo})", xlabel="env steps (k)", ylabel=f"greedy eval {metric} (IQM, 95% CI)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_scores(agg: dict, path: Path) -> Path:
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(agg))
+    for ax, ((algo, env), by_method) in zip(axes, sorted(agg.items()), strict=True):
+        names = list(by_method)
+        for offset, stat, marker in ((-0.15, "iqm", "o"), (0.15, "mean", "s")):
+            pts = np.array([by_method[m][stat] for m in names])
+            ax.errorbar(pts[:, 0], np.arange(len(names)) + offset, xerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]],
+                        fmt=marker, capsize=3, label=stat.upper() if stat == "iqm" else stat)
+        ax.set_yticks(range(len(names)), names)
+        ax.set(title=f"{env} ({algo})", xlabel="score: mean of the last 4 evals (95% CI)")
+        ax.grid(alpha=0.3, axis="x")
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_params(path: Path) -> Path:
+    """Trainable actor parameters against the number of agents, rank 8 (a SMAC-sized agent, as in
+    benchmarks/train_speed.py), from sb3_lorasa.analysis.actor_sizes."""
+    from sb3_lorasa.analysis import actor_sizes
+    from sb3_lorasa.common import EnvSpec
+
+    plt = _pyplot()
+    counts = [2, 4, 8, 16, 32]
+    sizes = [actor_sizes(EnvSpec(n, 64, 128, True, 16), 8, [i % 2 for i in range(n)]) for n in counts]
+    fig, (ax,) = _panels(plt, 1, 5.5, 3.8)
+    for method in ("PS", "NPS", "MTL", "SePS", "PS+LoRA"):
+        ax.plot(counts, [s[method][1] for s in sizes], marker="o", label=method)
+    ax.set(xscale="log", yscale="log", xlabel="agents", ylabel="trainable actor parameters",
+           title="obs 64, 16 actions, rank 8 (PS+LoRA: phase 2)")
+    ax.set_xticks(counts, [str(c) for c in counts])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_sps(runs: list[Run], path: Path) -> Path:
+    plt = _pyplot()
+    sps: dict = defaultdict(list)
+    for run in runs:
+        if run.meta.get("median_sps"):
+            sps[run.env, run.method].append(run.meta["median_sps"])
+    env_names = sorted({e for e, _ in sps})
+    methods = sorted({m for _, m in sps})
+    fig, (ax,) = _panels(plt, 1, max(5.0, 1.2 * len(env_names) * len(methods) / 2), 3.6)
+    width = 0.8 / max(len(methods), 1)
+    for i, method in enumerate(methods):
+        ax.bar(np.arange(len(env_names)) + i * width, [np.mean(sps.get((e, method), [0])) for e in env_names],
+               width, label=method)
+    ax.set_xticks(np.arange(len(env_names)) + 0.4 - width / 2, env_names)
+    ax.set(ylabel="training env steps / s (median, one thread)", title="training speed per method")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers")
+
+
+def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path, log_x: bool = False) -> Path | None:
+    """IQM score with its CI against an ablated setting, one panel per env that has it; PS as a band."""
+    keys = [k for k, by_method in sorted(agg.items()) if sum(n in by_method for n in names) >= 2]
+    if not keys:
+        return None
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(keys))
+    for ax, key in zip(axes, keys, strict=True):
+        by_method = agg[key]
+        have = [(x, n) for x, n in zip(xs, names, strict=True) if n in by_method]
+        pts = np.array([by_method[n]["iqm"] for _, n in have])
+        pos = [x for x, _ in have] if all(isinstance(x, (int, float)) for x, _ in have) else list(range(len(have)))
+        ax.errorbar(pos, pts[:, 0], yerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o-", capsize=3,
+                    label="PS+LoRA")
+        if "ps" in by_method:
+            ps = by_method["ps"]["iqm"]
+            ax.axhline(ps[0], color="grey", label="PS")
+            ax.axhspan(ps[1], ps[2], color="grey", alpha=0.15)
+        if log_x:
+            ax.set_xscale("log", base=2)
+        ax.set_xticks(pos, [str(x) for x, _ in have])
+        ax.set(title=f"{key[1]} ({key[0]})", xlabel=label, ylabel="IQM score (95% CI)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_policy(checkpoint: Path, env: str, path: Path, episodes: int = 3) -> Path:
+    """Wasserstein distances between agents, sparsity of shared weights and deltas, per-layer norms."""
+    from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
+
+    plt = _pyplot()
+    actor, _ = load_actor(checkpoint)
+    fig, (ax_w, ax_s, ax_n) = _panels(plt, 3)
+    dist = action_distances(actor, env, episodes=episodes, max_steps=2000)
+    image = ax_w.imshow(dist, cmap="viridis")
+    fig.colorbar(image, ax=ax_w)
+    ax_w.set(title=f"{env}: Wasserstein distance between agents", xlabel="agent", ylabel="agent")
+    for name, (thresholds, percent) in sparsity_comparison(actor).items():
+        ax_s.plot(np.linspace(0, 1, len(thresholds)), percent, label=name)
+    ax_s.set(title="% of |weights| >= threshold", xlabel="threshold (fraction of min..max)", ylabel="%")
+    ax_s.legend(fontsize=8)
+    norms = layer_norms(actor)
+    layers = list(norms)
+    for i, part in enumerate(("shared", "merged", "delta")):
+        ax_n.bar(np.arange(len(layers)) + (i - 1) * 0.27, [norms[n][part] for n in layers], 0.27, label=part)
+    ax_n.set_xticks(range(len(layers)), layers, rotation=45, ha="right", fontsize=7)
+    ax_n.set(title="Frobenius norm per layer (mean over agents)")
+    ax_n.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episodes: int = 5) -> None:
+    """Aggregate the finished cells of a grid into `out` and print the tables (`ablations`: see `claims`);
+    `policy_episodes` 0 skips the policy figures."""
+    runs, merged = load(cells)
+    if not runs:
+        print("no finished cells yet")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "marl_eval.json").write_text(json.dumps(merged, indent=1))
+    agg = aggregate(runs, reps)
+    tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
+    for name, text in tables.items():
+        (out / name).write_text(text + "\n")
+        print(f"\n{text}")
+    written = [plot_curves(runs, reps, out / "learning_curves.png"), plot_scores(agg, out / "aggregate_scores.png"),
+               plot_params(out / "params_vs_agents.png"), plot_sps(runs, out / "training_sps.png"),
+               *(plot_ablation(agg, list(methods), list(methods.values()), label, out / f"ablation_{name}.png",
+                               log_x=name == "ranks")
+                 for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True))]
+    if policy_episodes:
+        for env in sorted({c.env for c in cells}):
+            lora = sorted((c for c in cells if c.env == env and c.method == "ps+lora" and c.final()),
+                          key=lambda c: c.seed)
+            if lora:
+                written.append(plot_policy(lora[0].path, env, out / f"policy_{env}.png", policy_episodes))
+    print("\nwrote " + ", ".join(str(p) for p in [out / "marl_eval.json", *(out / n for n in tables), *written] if p))

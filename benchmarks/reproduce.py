@@ -1,0 +1,349 @@
+"""Reproduce the paper's claims at laptop scale: run a grid of training runs, aggregate with rliable,
+draw the figures and print the claims table.
+
+    python benchmarks/reproduce.py --grid smoke                   # the test suite's run, under a minute
+    python benchmarks/reproduce.py --grid main --workers 2        # about 2.5 h on 2 cores (see Sizing)
+    python benchmarks/reproduce.py --grid ranks --workers 2       # about 25 min
+    python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
+    python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
+    python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
+    python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
+    python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
+
+The paper's full grid (12M env steps, 5 seeds) on a Slurm cluster, one job per cell in job arrays:
+
+    python benchmarks/reproduce.py --grid main --total-timesteps 12000000 --launcher slurm \\
+        --partition cpu --time 2880 --cpus 2 --runs-dir runs/paper
+
+Needs the `repro` extra: `pip install -e '.[repro]'` (rliable, submitit, matplotlib).
+
+Cells. Each cell (algo, env, method, seed) is its own processes of `algos/<algo>_lora.py` in
+`<runs-dir>/<env>__<algo>__<method>__<seed>__<B/1000>k` (benchmarks/grid.py, shared with
+learning_results.py). Finished cells are reused and unfinished ones resumed, so an interrupted grid
+picks up where it stopped. With `--launcher local` (the default) `--workers` cells run at once, each
+on one torch thread; with `--launcher slurm` submitit submits the cells that can start as one job
+array, and a paired LoRA cell in a later array once its base run has kept its switch checkpoint.
+Keep this process running (in tmux on a login node): it schedules and shows the progress bar.
+
+The fair LoRA protocol (the paper's two-step recipe). For each seed, one PS run trains to the switch
+step and keeps that checkpoint; from it PS continues (`--resume` with the full budget) and PS+LoRA
+starts (`--pretrained`), so both share the phase-1 policy and are compared at equal total env steps.
+NPS, MTL and SePS run from scratch with the same budget. `ps+lora` switches at the scripts' default
+(30% of the budget on these envs); the switch grid compares 10/30/50/70% and `--switch-step auto`
+(sb3_lorasa/switch.py) from the same PS runs.
+
+Evaluation and score. Every cell evaluates greedily (adapters merged) every B/20 env steps, on 32
+episodes on combat maps (win rate) and 10 on MaMuJoCo (return), as in the paper's tables. One eval
+is noisy (a Walker 3x2 run measured 486, 138, 512, 446 at 700k-1M), so the **score of a run is the
+mean of its last 4 evals** (the last 20% of training; fewer when a run has fewer evals); the final
+eval is reported only beside it. Each cell writes `marl_eval.json` in its run folder, in marl-eval's
+layout (env -> task -> algorithm -> seed -> step_<i> -> metrics, plus `absolute_metrics` holding
+the score), and `cell.json` (budget, switch step, trainable actor parameters, median training SPS).
+All cells merge into `<out>/marl_eval.json`.
+
+Aggregation (benchmarks/report.py): per env and method, the IQM and mean of the scores over seeds
+with 95% stratified-bootstrap CIs (rliable), the probability of improvement of PS+LoRA over PS and
+over NPS, learning curves (IQM and CI per eval step) and the claims table with a verdict each.
+
+Sizing of the main grid (about 2.5 h of wall time on the 2-core machine, 2 workers). Measured MAPPO
+PS training SPS on one thread (8 envs, machine at load 4-5, so unloaded it is about 1.4x higher):
+2s3z 724, 3s5z 720, walker3x2 616, halfcheetah2x3 1958; `SPS` below holds the unloaded estimates.
+Per env, 5 seeds cost PS B + PS+LoRA 0.7 B (from the 30% switch) + NPS B (at about 1.05x the cost),
+about 13.75 B env steps, plus the evals (20 per run) and about 5 s of start-up per process. Budgets
+that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins at 200k and 1.0 at
+300k), 3s5z 300k (more units, and its switch grid will say more), halfcheetah2x3 300k (the slow test
+reaches a return of about 1900 there), walker3x2 300k (the slowest env per step; PS reaches about
+500 at 500k, so Walker is the least converged of the four and its verdicts the weakest). That is
+about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h on 2 workers. The
+ablations run 3 seeds on one env each: ranks on 2s3z, layers on halfcheetah2x3, the switch on
+walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
+throughput issue's speedups and raise the budgets to fill the same time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grid  # noqa: E402  (benchmarks/grid.py)
+from grid import DEFAULT_BUDGET, METHODS, Cell, Method, metric  # noqa: E402
+from report import score  # noqa: E402  (benchmarks/report.py; rliable and matplotlib load only when used)
+
+import envs  # noqa: E402
+
+SCRIPT = Path(__file__).resolve()
+RANKS = {2: "ps+lora-r2", 4: "ps+lora-r4", 8: "ps+lora", 16: "ps+lora-r16", 32: "ps+lora-r32"}
+SWITCHES = {0.1: "ps+lora@0.1", 0.3: "ps+lora@0.3", 0.5: "ps+lora@0.5", 0.7: "ps+lora@0.7", "auto": "ps+lora@auto"}
+LAYERS = {"all layers": "ps+lora", "head only": "ps+lora-head", "GRU only": "ps+lora-gru",
+          "fc layers only": "ps+lora-fc"}  # the paper's placement ablation
+LAYER_FLAGS = {"ps+lora-head": ("head",), "ps+lora-gru": ("gru.input_proj", "gru.hidden_proj"),
+               "ps+lora-fc": ("fc1", "fc2", "fc3", "fc6")}
+ALL_METHODS: dict[str, Method] = {
+    **METHODS,
+    **{name: Method(("--rank", str(r)), base="ps") for r, name in RANKS.items() if name != "ps+lora"},
+    **{name: Method(("--rank", "8"), base="ps", switch=s) for s, name in SWITCHES.items()},
+    **{name: Method(("--rank", "8", "--lora-layers", *layers), base="ps") for name, layers in LAYER_FLAGS.items()},
+}
+ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS}
+EVALS_PER_RUN = 20
+EVAL_EPISODES = {True: 10, False: 32}  # by envs.is_mamujoco, as in the paper's tables
+# Estimated unloaded training SPS on one thread (measured at load 4-5 x 1.4; see Sizing).
+SPS = {"3m": 1300, "8m": 1000, "2s3z": 1000, "3s5z": 1000, "1c3s5z": 900, "MMM": 900,
+       "halfcheetah2x3": 2700, "walker3x2": 860, "ant4x2": 700}
+START_S = 5.0  # start-up of one script process (imports, env construction)
+
+
+@dataclass
+class Grid:
+    envs: list[str]
+    methods: list[str]
+    seeds: list[int]
+    budgets: dict[str, int]
+    algos: list[str] = field(default_factory=lambda: ["mappo"])
+    flags: list[str] = field(default_factory=list)  # for every run of the grid
+    evals_per_run: int = EVALS_PER_RUN
+    eval_episodes: int | None = None  # None: EVAL_EPISODES
+
+
+GRIDS = {
+    "main": Grid(["2s3z", "3s5z", "walker3x2", "halfcheetah2x3"], ["ps", "ps+lora", "nps"], [1, 2, 3, 4, 5],
+                 {"2s3z": 200_000, "3s5z": 300_000, "walker3x2": 300_000, "halfcheetah2x3": 300_000}),
+    "ranks": Grid(["2s3z"], ["ps", *RANKS.values()], [1, 2, 3], {"2s3z": 200_000}),
+    "switch": Grid(["walker3x2", "2s3z"], ["ps", *SWITCHES.values()], [1, 2, 3],
+                   {"walker3x2": 300_000, "2s3z": 200_000}),
+    "layers": Grid(["halfcheetah2x3"], ["ps", *LAYERS.values()], [1, 2, 3],
+                   {"halfcheetah2x3": 300_000}),
+    "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
+                  flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
+                  evals_per_run=3, eval_episodes=1),
+}
+
+
+class GridCell(Cell):
+    """A cell with the grid's eval schedule; `spec` rebuilds it in another process (Slurm)."""
+
+    def __init__(self, runs_dir: Path, g: Grid, algo: str, env: str, method: str, seed: int) -> None:
+        budget = g.budgets[env]
+        super().__init__(runs_dir, algo, env, method, seed, budget, g.methods, ALL_METHODS,
+                         eval_interval=max(budget // g.evals_per_run, 1))
+        episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
+        self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
+        self.runs_dir, self.grid = runs_dir, g
+
+    def spec(self) -> dict:
+        return {"runs_dir": str(self.runs_dir), "grid": self.grid.__dict__, "cell": [self.algo, self.env,
+                self.method, self.seed]}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> GridCell:
+        return cls(Path(spec["runs_dir"]), Grid(**spec["grid"]), *spec["cell"])
+
+
+def grid_cells(runs_dir: Path, g: Grid) -> list[GridCell]:
+    n_agents = {env: len(envs.make_env(env).possible_agents) for env in g.envs}
+    return [GridCell(runs_dir, g, a, e, m, s) for a in g.algos for e in g.envs for m in g.methods for s in g.seeds
+            if not (m.startswith("seps") and n_agents[e] < 3)]  # SePS clusters need >= 3 agents
+
+
+# ---- One cell: train, then write its results ------------------------------------------------------------
+def write_results(cell: GridCell) -> None:
+    """`marl_eval.json` (marl-eval's layout) and `cell.json` (what the figures need besides) in the run folder."""
+    curve = cell.curve()
+    steps = {f"step_{i}": {"step_count": int(row["step"]), "return": [row["episodic_return"]],
+                           **({"win_rate": [row["win_rate"]]} if "win_rate" in row else {})}
+             for i, row in enumerate(curve)}
+    key = "return" if metric(cell.env) == "episodic_return" else "win_rate"
+    steps["absolute_metrics"] = {key: [score([row[metric(cell.env)] for row in curve])]}
+    family = "mamujoco" if envs.is_mamujoco(cell.env) else "combat"
+    record = {family: {cell.env: {f"{cell.algo}_{cell.method}": {f"seed_{cell.seed}": steps}}}}
+    (cell.path / "marl_eval.json").write_text(json.dumps(record, indent=1))
+    rows = []
+    for path in sorted(cell.path.glob("progress*.csv")):
+        with open(path) as f:
+            rows += list(csv.DictReader(f))
+    sps = [float(r["charts/SPS"]) for r in rows if r.get("charts/SPS")]
+    trainable = [float(r["params/actor_trainable"]) for r in rows if r.get("params/actor_trainable")]
+    meta = {"algo": cell.algo, "env": cell.env, "method": cell.method, "seed": cell.seed, "budget": cell.budget,
+            "eval_interval": cell.eval_interval, "metric": metric(cell.env), "switch_step": cell.offset() or None,
+            "n_agents": len(envs.make_env(cell.env).possible_agents),
+            "actor_trainable": trainable[-1] if trainable else None,
+            "median_sps": statistics.median(sps) if sps else None}
+    (cell.path / "cell.json").write_text(json.dumps(meta, indent=1))
+
+
+def run_cell(cell: GridCell) -> bool:
+    cell.runs_dir.mkdir(parents=True, exist_ok=True)
+    log = cell.runs_dir / f"{cell.path.name}.log"
+    ok = cell.final() is not None or grid.run_cell(cell, cell.runs_dir, cell.extra, log)
+    if ok:
+        write_results(cell)
+    return ok
+
+
+# ---- Launchers ------------------------------------------------------------------------------------------
+class LocalLauncher:
+    def __init__(self, workers: int) -> None:
+        self.pool = ThreadPoolExecutor(workers)
+
+    def submit(self, cells: list[GridCell]) -> list:
+        return [self.pool.submit(run_cell, cell) for cell in cells]
+
+
+class SubmititLauncher:
+    """Cells as Slurm job arrays through submitit; each job runs `reproduce.py --run-cell SPEC`."""
+
+    def __init__(self, folder: Path, cluster: str, partition: str | None, minutes: int, cpus: int) -> None:
+        import submitit
+
+        self.submitit = submitit
+        self.executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
+        params = dict(timeout_min=minutes, cpus_per_task=cpus, name="lorasa-repro")
+        if partition:
+            params["slurm_partition"] = partition
+        self.executor.update_parameters(**params)
+
+    def submit(self, cells: list[GridCell]) -> list:
+        with self.executor.batch():  # one job array
+            jobs = [self.executor.submit(self.submitit.helpers.CommandFunction(
+                [sys.executable, str(SCRIPT), "--run-cell", json.dumps(cell.spec())], verbose=False)) for cell in cells]
+        return jobs
+
+
+def succeeded(job) -> bool:
+    try:
+        return job.result() is not False
+    except Exception:  # a failed Slurm job, or a leg's non-zero exit behind CommandFunction
+        return False
+
+
+def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
+    """Run every unfinished cell, each once it can start (a paired LoRA cell once its base run has kept
+    its switch checkpoint), with a progress bar over the grid. Returns the cells that failed."""
+    from tqdm import tqdm
+
+    todo = [cell for cell in cells if cell.final() is None]
+    for cell in cells:
+        if cell.final() is not None and not (cell.path / "marl_eval.json").exists():
+            write_results(cell)
+    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", desc="grid", dynamic_ncols=True)
+    running: dict[Path, tuple[GridCell, object]] = {}
+    failed: list[GridCell] = []
+    while todo or running:
+        ready = [cell for cell in todo if cell.base is None or cell.start() is not None]
+        if ready:
+            running.update({c.path: (c, job) for c, job in zip(ready, launcher.submit(ready), strict=True)})
+            todo = [cell for cell in todo if cell not in ready]
+        for path, (cell, job) in list(running.items()):
+            if job.done():
+                del running[path]
+                bar.update(1)
+                if not succeeded(job):
+                    failed.append(cell)
+                    tqdm.write(f"FAILED {cell.path.name} (log: {cell.runs_dir / cell.path.name}.log)")
+        waiting = {cell.path for cell in todo} | set(running)
+        for cell in [c for c in todo if c.base not in waiting and c.start() is None]:  # its base is done or failed
+            todo.remove(cell)
+            failed.append(cell)
+            bar.update(1)
+            tqdm.write(f"FAILED {cell.path.name}: its base run kept no switch checkpoint")
+        if todo or running:
+            time.sleep(poll)
+    bar.close()
+    return failed
+
+
+def plan(cells: list[GridCell], workers: int) -> str:
+    """The cells and an estimated wall time from `SPS` (training, evals, process start-ups)."""
+    seconds = 0.0
+    for cell in cells:
+        steps = cell.budget - (cell.switch if cell.base is not None and cell.switch != "auto" else 0)
+        if cell.base is not None and cell.switch == "auto":
+            steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
+        cost = 1.05 if "nps" in cell.method else 1.0
+        episodes = int(cell.extra[cell.extra.index("--eval-episodes") + 1])
+        eval_steps = steps / cell.eval_interval * episodes * (1000 if envs.is_mamujoco(cell.env) else 100)
+        legs = 1 + len(cell.keeps) + (cell.budget // (2 * cell.eval_interval) if "auto" in cell.keeps else 0)
+        seconds += steps * cost / SPS.get(cell.env, 1000) + eval_steps / 3000 + legs * START_S
+    hours = seconds / 3600
+    return f"{len(cells)} cells, about {hours:.1f} worker-hours: {hours / workers:.1f} h on {workers} workers"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grid", choices=list(GRIDS), help="a named grid (else --envs --methods ...)")
+    parser.add_argument("--envs", nargs="+", help="env names of the scripts' --env (explicit grid)")
+    parser.add_argument("--methods", nargs="+", choices=list(ALL_METHODS), help="methods (explicit grid)")
+    parser.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the grid's, else 1 2 3)")
+    parser.add_argument("--total-timesteps", type=int, help="budget of every run (default: the grid's per-env budget)")
+    parser.add_argument("--algos", nargs="+", choices=["mappo", "a2po"], help="default: mappo")
+    parser.add_argument("--evals-per-run", type=int, help=f"evals per run (default: the grid's, else {EVALS_PER_RUN})")
+    parser.add_argument("--eval-episodes", type=int, help="episodes per eval (default: 32 combat, 10 MaMuJoCo)")
+    parser.add_argument("--extra-flags", default="", help="flags for every run (--extra-flags=--num-envs=16)")
+    parser.add_argument("--runs-dir", type=Path, help="default: runs/reproduce/<grid>")
+    parser.add_argument("--out", type=Path, help="figures, claims and merged JSON (default: results/<grid>)")
+    parser.add_argument("--launcher", choices=["local", "slurm"], default="local")
+    parser.add_argument("--workers", type=int, default=2, help="local: cells at once, each on one torch thread")
+    parser.add_argument("--partition", help="slurm: partition")
+    parser.add_argument("--time", type=int, default=24 * 60, help="slurm: time limit per cell in minutes")
+    parser.add_argument("--cpus", type=int, default=1, help="slurm: cpus per cell")
+    parser.add_argument("--submitit-cluster", default="slurm", choices=["slurm", "local", "debug"],
+                        help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
+    parser.add_argument("--poll", type=float, default=10.0, help="seconds between checks of running cells")
+    parser.add_argument("--reps", type=int, default=20_000, help="bootstrap resamples of the CIs")
+    parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
+    parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
+    parser.add_argument("--no-policy-figures", action="store_true", help="skip the figures of one trained checkpoint")
+    parser.add_argument("--policy-episodes", type=int, default=5, help="episodes for the policy figures' distances")
+    parser.add_argument("--run-cell", help=argparse.SUPPRESS)  # one cell, in a Slurm job
+    opts = parser.parse_args()
+    if opts.run_cell:
+        sys.exit(0 if run_cell(GridCell.from_spec(json.loads(opts.run_cell))) else 1)
+
+    name = opts.grid or "custom"
+    if opts.grid:
+        g = Grid(**GRIDS[opts.grid].__dict__)
+    elif opts.envs and opts.methods:
+        g = Grid(opts.envs, opts.methods, [1, 2, 3], {})
+    else:
+        parser.error("give --grid, or --envs and --methods")
+    g.envs, g.methods = opts.envs or g.envs, opts.methods or g.methods
+    g.seeds, g.algos = opts.seeds or g.seeds, opts.algos or g.algos
+    g.evals_per_run, g.eval_episodes = opts.evals_per_run or g.evals_per_run, opts.eval_episodes or g.eval_episodes
+    g.flags = [*g.flags, *shlex.split(opts.extra_flags)]
+    g.budgets = {env: opts.total_timesteps or g.budgets.get(env) or DEFAULT_BUDGET[envs.is_mamujoco(env)]
+                 for env in g.envs}
+    runs_dir = opts.runs_dir or Path("runs/reproduce") / name
+    out = opts.out or Path("results") / name
+    try:
+        cells = grid_cells(runs_dir, g)
+    except ValueError as err:
+        parser.error(str(err))
+    if opts.plan:
+        print(plan(cells, opts.workers))
+        return
+    failed = []
+    if not opts.plots_only:
+        if opts.launcher == "local":
+            launcher = LocalLauncher(opts.workers)
+        else:
+            launcher = SubmititLauncher(runs_dir / "submitit", opts.submitit_cluster, opts.partition, opts.time,
+                                        opts.cpus)
+        failed = schedule(cells, launcher, opts.poll)
+    import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
+
+    report.report(cells, out, opts.reps, ABLATIONS, 0 if opts.no_policy_figures else opts.policy_episodes)
+    if failed:
+        sys.exit(f"error: {len(failed)} cells failed: " + ", ".join(c.path.name for c in failed))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""benchmarks/reproduce.py: the smoke grid end to end (local launcher, reuse, marl-eval JSON, rliable,
+figures, claims), the Slurm path through submitit's local executor, and the grid's auto-switch legs."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from _scripts import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import grid  # noqa: E402
+import report  # noqa: E402
+import reproduce  # noqa: E402
+
+pytest.importorskip("rliable")
+pytest.importorskip("submitit")
+
+FAST = ["--poll", "0.2", "--reps", "200"]
+
+
+def reproduce_cli(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *args, *FAST],
+                          capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_smoke_grid_runs_reuses_aggregates_and_plots(tmp_path):
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(out), "--policy-episodes", "1")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+
+    merged = json.loads((out / "marl_eval.json").read_text())
+    seed = merged["combat"]["3m"]["mappo_ps"]["seed_1"]
+    assert {"step_count", "return", "win_rate"} <= set(seed["step_0"]) and "win_rate" in seed["absolute_metrics"]
+    assert set(merged["mamujoco"]["halfcheetah2x3"]) == {"mappo_ps", "mappo_ps+lora"}
+    assert set(merged["mamujoco"]["halfcheetah2x3"]["mappo_ps+lora"]) == {"seed_1", "seed_2"}
+    lora = json.loads((runs / "3m__mappo__ps+lora__1__1k" / "cell.json").read_text())
+    base = merged["combat"]["3m"]["mappo_ps"]["seed_1"]
+    lora_curve = merged["combat"]["3m"]["mappo_ps+lora"]["seed_1"]
+    assert lora["switch_step"] == lora_curve["step_0"]["step_count"]  # the paired curve starts at the switch
+    assert lora_curve["step_0"] in base.values()  # ... with the base run's eval of the policy it starts from
+    for name in ("learning_curves", "aggregate_scores", "params_vs_agents", "training_sps", "policy_3m"):
+        assert (out / f"{name}.png").stat().st_size > 1000, name
+    claims = (out / "claims.md").read_text()
+    assert "| PS+LoRA beats PS | mappo / 3m | P(ps+lora > ps) = " in claims
+    assert all(row.rstrip(" |").rsplit("| ", 1)[1] in ("reproduced", "not reproduced", "inconclusive")
+               for row in claims.splitlines()[2:])
+    assert "IQM score [95% CI]" in (out / "aggregate.md").read_text()
+
+    logs = {p: p.stat().st_mtime for p in runs.glob("*.log")}
+    (out / "claims.md").unlink()
+    again = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(out), "--no-policy-figures")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert {p: p.stat().st_mtime for p in runs.glob("*.log")} == logs  # every cell reused, nothing ran
+    assert (out / "claims.md").read_text() == claims  # the same numbers from the results on disk
+
+    plots = tmp_path / "plots"
+    only = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(plots), "--plots-only",
+                         "--no-policy-figures")
+    assert only.returncode == 0, only.stderr[-3000:]
+    assert (plots / "learning_curves.png").exists() and (plots / "claims.md").read_text() == claims
+
+
+def test_slurm_launcher_through_submitit_local_executor(tmp_path):
+    runs = tmp_path / "runs"
+    done = reproduce_cli("--envs", "3m", "--methods", "ps", "ps+lora", "--seeds", "3", "--total-timesteps", "800",
+                         "--evals-per-run", "2", "--eval-episodes", "1", "--extra-flags=--num-envs 2 --num-steps 100",
+                         "--launcher", "slurm", "--submitit-cluster", "local", "--runs-dir", str(runs),
+                         "--out", str(tmp_path / "out"), "--no-policy-figures")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    for method in ("ps", "ps+lora"):
+        assert (runs / f"3m__mappo__{method}__3__0k" / "marl_eval.json").exists()
+    assert list((runs / "submitit").glob("*_result.pkl"))  # both went through submitit jobs
+
+
+def fake_run(path, steps, values, key="win_rate"):
+    """A run folder as the scripts leave it: eval rows in progress.csv, `latest` at the last step."""
+    (path / "checkpoints" / f"step_{steps[-1]:012d}").mkdir(parents=True, exist_ok=True)
+    (path / "checkpoints" / f"step_{steps[-1]:012d}" / "backbone.pt").write_text("")
+    (path / "checkpoints" / "latest").write_text(f"step_{steps[-1]:012d}")
+    rows = [f"{s},{v},{v}" for s, v in zip(steps, values, strict=True)]
+    (path / "progress.csv").write_text(f"time/total_timesteps,eval/episodic_return,eval/{key}\n" + "\n".join(rows))
+
+
+def test_auto_switch_legs_stop_at_each_eval_until_the_rule_fires(tmp_path):
+    g = reproduce.Grid(["3m"], ["ps", "ps+lora@auto", "ps+lora@0.3"], [1], {"3m": 20_000})
+    base = reproduce.GridCell(tmp_path, g, "mappo", "3m", "ps", 1)
+    assert base.eval_interval == 1000 and base.keeps == [6000, "auto"]
+    (first, check) = grid.commands(base, tmp_path, base.extra)
+    assert first[first.index("--total-timesteps") + 1] == "1000" and check == grid.CHECK_AUTO
+
+    steps = list(range(1000, 6000, 1000))
+    fake_run(base.path, steps, [0.0, 0.1, 0.4, 0.7, 0.8])
+    leg, keep = grid.commands(base, tmp_path, base.extra)  # the 30% switch comes before the next eval
+    assert leg[leg.index("--total-timesteps") + 1] == "6000" and keep == grid.KEEP_SWITCH
+
+    (base.path / "switch_6000").mkdir()
+    curve = [0.0, 0.1, 0.4, 0.7, 0.8, 0.85, 0.86, 0.86, 0.87]
+    fired = int(grid.AUTO_SWITCH.first_switch(list(range(1000, 10_000, 1000)), curve, 20_000))
+    assert 6000 <= fired < 14_000
+    fake_run(base.path, list(range(1000, fired, 1000)), curve[: fired // 1000 - 1])
+    grid.check_auto(base)
+    assert not list(base.path.glob("auto_switch_*"))  # not yet: one more eval
+    fake_run(base.path, list(range(1000, fired + 1, 1000)), curve[: fired // 1000])
+    grid.check_auto(base)
+    assert (base.path / f"auto_switch_{fired}").is_dir()
+    (final,) = grid.commands(base, tmp_path, base.extra)  # then straight to the budget
+    assert final[final.index("--total-timesteps") + 1] == "20000"
+
+    lora = reproduce.GridCell(tmp_path, g, "mappo", "3m", "ps+lora@auto", 1)
+    (cmd,) = grid.commands(lora, tmp_path, lora.extra)
+    assert cmd[cmd.index("--pretrained") + 1] == str(base.path / f"auto_switch_{fired}")
+    assert cmd[cmd.index("--total-timesteps") + 1] == str(20_000 - fired)
+
+
+def test_verdicts_follow_the_probability_of_improvement():
+    assert report.beats((0.9, 0.6, 1.0)) == "reproduced"
+    assert report.beats((0.1, 0.0, 0.4)) == "not reproduced"
+    assert report.beats((0.6, 0.3, 0.9)) == "inconclusive"
+    assert report.close((0.45, 0.3, 0.7)) == "reproduced" and report.close((0.4, 0.1, 0.7)) == "inconclusive"
+    assert report.combine(["reproduced", "inconclusive"]) == "inconclusive"
+    clear = report.improvement(np.array([5.0, 6, 7, 8, 9]), np.array([0.0, 1, 2, 3, 4]), 500)
+    assert clear[0] == 1.0 and clear[1] == 1.0
+    assert report.score([0, 0, 1, 2, 3, 4]) == 2.5  # the mean of the last 4 evals
