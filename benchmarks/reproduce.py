@@ -140,7 +140,7 @@ class GridCell(Cell):
         self.runs_dir, self.grid = runs_dir, g
 
     def spec(self) -> dict:
-        return {"runs_dir": str(self.runs_dir), "grid": self.grid.__dict__, "cell": [self.algo, self.env,
+        return {"runs_dir": str(self.runs_dir.resolve()), "grid": self.grid.__dict__, "cell": [self.algo, self.env,
                 self.method, self.seed]}
 
     @classmethod
