@@ -92,6 +92,7 @@ from sb3_lorasa.common import (
     GracefulInterrupt,
     ValueNormalizer,
     action_distribution,
+    action_log_probs,
     check_compatible,
     env_snapshot,
     evaluate,
@@ -479,13 +480,12 @@ def rollout_log_probs(
 ) -> np.ndarray:
     """[14] Log-probs `(T, E, N)` of the stored actions, under the current actor for `agents` (default all; the
     others keep their rollout log-probs): every chunk in one batched forward, from the stored hidden states."""
-    # A private generator: the chunks' order does not matter here, and the global RNG stream stays MAPPO's.
-    mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device, agents=agents))
-    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts, mb.agents)
-    log_probs, current = torch.empty_like(mb.old_log_probs), buffer.per_agent(buffer.log_probs).copy()
-    dist = action_distribution(out, log_std, mb.action_masks)
-    log_probs[:, mb.index] = dist.log_prob(flat_actions(mb.actions, discrete)).reshape(mb.alive.shape)
-    current[..., slice(None) if agents is None else agents] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
+    cols = torch.arange(actor.n_agents, device=device) if agents is None else torch.as_tensor(agents, device=device)
+    chunks = buffer.chunked_fields(chunk_len, device)  # cut once per rollout, shared with the update's minibatches
+    obs, actions, masks = (v if v is None else v.index_select(2, cols) for v in buffer.agent_fields(chunks))
+    out, log_std, _ = actor(obs, chunks["hidden"].index_select(1, cols), chunks["episode_starts"], cols)
+    log_probs, current = action_log_probs(out, log_std, masks, actions), buffer.per_agent(buffer.log_probs).copy()
+    current[..., cols.cpu().numpy()] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
     return current
 
 

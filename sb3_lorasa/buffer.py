@@ -68,6 +68,11 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         self.action_masks = np.ones((T, E, N, self.n_actions), np.float32) if self.n_actions else None
         self.hidden = np.zeros((T, E, N, self.hidden_size), np.float32)
         self.values_norm = np.zeros((T, E, N), np.float32)
+        self._chunks: tuple | None = None  # ((chunk_len, device), chunked fields) until the buffer changes
+
+    def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
+        super().compute_returns_and_advantage(last_values, dones)
+        self._chunks = None
 
     def add_step(
         self,
@@ -85,6 +90,7 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
     ) -> None:
         """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`."""
         pos, E, N = self.pos, self.num_envs, self.n_agents
+        self._chunks = None
         self.states[pos] = states
         self.alive[pos] = alive
         if self.action_masks is not None:
@@ -104,6 +110,44 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         """View an SB3 field `(T, E*N, ...)` as `(T, E, N, ...)`."""
         return array.reshape(self.buffer_size, self.num_envs, self.n_agents, *array.shape[2:])
 
+    def chunked(self, array: np.ndarray, chunk_len: int, device: torch.device | str = "cpu") -> torch.Tensor:
+        """`(T, E, ...)` -> `(L, T/L * E, ...)`: chunk c = (start block c // E, env c % E)."""
+        T, E = self.buffer_size, self.num_envs
+        if T % chunk_len:
+            raise ValueError(f"num_steps ({T}) must be a multiple of the chunk length ({chunk_len})")
+        array = array.reshape(T // chunk_len, chunk_len, E, *array.shape[2:])
+        array = np.swapaxes(array, 0, 1).reshape(chunk_len, T // chunk_len * E, *array.shape[3:])
+        return torch.as_tensor(array, device=device)
+
+    def chunked_fields(self, chunk_len: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor | None]:
+        """Every stored field of `RecurrentBatch` but the advantages, in chunks of all agents.
+
+        Made once and kept until the buffer changes (`add_step`, `compute_returns_and_advantage`,
+        `reset`), so the epochs of an update and A2PO's turns do not cut the rollout again.
+        """
+        key = (chunk_len, str(device))
+        if self._chunks is None or self._chunks[0] != key:
+            fields = dict(
+                obs=self.per_agent(self.observations),
+                actions=self.per_agent(self.actions),
+                old_log_probs=self.per_agent(self.log_probs),
+                returns=self.per_agent(self.returns),
+                old_values_norm=self.values_norm,
+                states=self.states,
+                alive=self.alive,
+                action_masks=self.action_masks,
+                episode_starts=self.per_agent(self.episode_starts)[:, :, 0],
+            )
+            chunks = {k: None if v is None else self.chunked(v, chunk_len, device) for k, v in fields.items()}
+            chunks["hidden"] = self.chunked(self.hidden, chunk_len, device)[0]  # the state at each chunk's first step
+            self._chunks = (key, chunks)
+        return self._chunks[1]
+
+    def agent_fields(self, chunks: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`(obs, actions, action_masks)` of `chunked_fields`, discrete actions without their last axis of 1."""
+        actions = chunks["actions"].squeeze(-1) if self.n_actions else chunks["actions"]
+        return chunks["obs"], actions, chunks["action_masks"]
+
     def recurrent_chunks(
         self,
         chunk_len: int,
@@ -119,41 +163,22 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         `agents` keeps only these agents' columns (A2PO's turn of one agent); pass `mb.agents` on
         to the actor and the critic. The chunks and their order do not depend on `agents`.
         """
-        T, E = self.buffer_size, self.num_envs
-        if T % chunk_len:
-            raise ValueError(f"num_steps ({T}) must be a multiple of the chunk length ({chunk_len})")
-        n_chunks = (T // chunk_len) * E
-
-        columns = None if agents is None else np.asarray(agents, dtype=np.int64)
-
-        def chunked(array: np.ndarray, per_agent: bool = True) -> torch.Tensor:
-            # (T, E, ...) -> (L, T/L * E, ...): chunk c = (start block, env)
-            if per_agent and columns is not None:
-                array = array[:, :, columns]
-            array = array.reshape(T // chunk_len, chunk_len, E, *array.shape[2:])
-            array = np.swapaxes(array, 0, 1).reshape(chunk_len, n_chunks, *array.shape[3:])
-            return torch.as_tensor(array, device=device)
-
+        fields = dict(self.chunked_fields(chunk_len, device))
         adv = self.per_agent(self.advantages) if advantages is None else advantages
-        fields = dict(
-            obs=chunked(self.per_agent(self.observations)),
-            actions=chunked(self.per_agent(self.actions)),
-            old_log_probs=chunked(self.per_agent(self.log_probs)),
-            advantages=chunked(adv.astype(np.float32)),
-            returns=chunked(self.per_agent(self.returns)),
-            old_values_norm=chunked(self.values_norm),
-            states=chunked(self.states, per_agent=False),
-            alive=chunked(self.alive),
-            action_masks=None if self.action_masks is None else chunked(self.action_masks),
-            episode_starts=chunked(self.per_agent(self.episode_starts)[:, :, 0], per_agent=False),
-        )
-        hidden = chunked(self.hidden)[0]  # the stored state at each chunk's first step
-        agent_index = None if columns is None else torch.as_tensor(columns, device=device)
+        fields["advantages"] = self.chunked(adv.astype(np.float32), chunk_len, device)
+        agent_index = None
+        if agents is not None:
+            agent_index = torch.as_tensor(np.asarray(agents, dtype=np.int64), device=device)
+            shared = ("states", "episode_starts")  # (L, C, ...) without an agent axis; hidden is (C, N, H)
+            fields = {
+                k: v if v is None or k in shared else v.index_select(1 if k == "hidden" else 2, agent_index)
+                for k, v in fields.items()
+            }
+        n_chunks = fields["obs"].shape[1]
         order = torch.randperm(n_chunks, generator=generator)
         for idx in order.chunk(num_minibatches):
             yield RecurrentBatch(
-                **{k: None if v is None else v[:, idx] for k, v in fields.items()},
-                hidden=hidden[idx],
+                **{k: None if v is None else (v[idx] if k == "hidden" else v[:, idx]) for k, v in fields.items()},
                 index=idx,
                 agents=agent_index,
             )

@@ -193,18 +193,38 @@ def sample_actions(
     actions for the same seed, tests/test_fast_paths.py), without building distribution objects
     at every step. Shapes: out `(..., A)`; actions `(...)` discrete, `(..., A)` continuous; log_probs `(...)`.
     """
-    if log_std is None:  # sb3-contrib normalises the logits, masks them with -1e8 (or not) and normalises again
-        logits = out - out.logsumexp(dim=-1, keepdim=True)
-        if action_masks is not None:
-            logits = torch.where(action_masks > 0, logits, torch.tensor(-1e8, dtype=logits.dtype, device=logits.device))
-        logits = logits - logits.logsumexp(dim=-1, keepdim=True)
+    if log_std is None:
+        logits = _masked_log_softmax(out, action_masks)
         flat = logits.reshape(-1, logits.shape[-1])
         actions = torch.multinomial(flat.softmax(-1), 1, True).T.reshape(out.shape[:-1])
         return actions, logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-    std = torch.ones_like(out) * log_std.exp()  # torch's Normal.rsample and log_prob, summed over dims as SB3
+    std = torch.ones_like(out) * log_std.exp()  # torch's Normal.rsample, as SB3
     actions = out + torch.empty(out.shape, dtype=out.dtype, device=out.device).normal_() * std
-    log_probs = -((actions - out) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
-    return actions, log_probs.sum(-1)
+    return actions, _gaussian_log_prob(actions, out, std)
+
+
+def action_log_probs(
+    out: torch.Tensor, log_std: torch.Tensor | None, action_masks: torch.Tensor | None, actions: torch.Tensor
+) -> torch.Tensor:
+    """`action_distribution(out, log_std, action_masks).log_prob(actions)` (the same arithmetic, so the
+    same values: tests/test_fast_paths.py) without distribution objects, in the shape `out.shape[:-1]`."""
+    if log_std is None:
+        return _masked_log_softmax(out, action_masks).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    return _gaussian_log_prob(actions, out, torch.ones_like(out) * log_std.exp())
+
+
+def _masked_log_softmax(out: torch.Tensor, action_masks: torch.Tensor | None) -> torch.Tensor:
+    """sb3-contrib's masked logits: normalised, masked with -1e8 (or not) and normalised again."""
+    logits = out - out.logsumexp(dim=-1, keepdim=True)
+    if action_masks is not None:
+        logits = torch.where(action_masks > 0, logits, torch.tensor(-1e8, dtype=logits.dtype, device=logits.device))
+    return logits - logits.logsumexp(dim=-1, keepdim=True)
+
+
+def _gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """torch's Normal.log_prob, summed over the action dims as SB3 does."""
+    log_probs = -((actions - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+    return log_probs.sum(-1)
 
 
 def flat_actions(actions: torch.Tensor, discrete: bool) -> torch.Tensor:

@@ -104,7 +104,7 @@ class AgentLinear(nn.Module):
         self.lora_alpha = 0.0
         self.lora_A: nn.Parameter | None = None
         self.lora_B: nn.Parameter | None = None
-        self._cache: tuple | None = None  # (tensors, versions, alpha, inference mode, params) of the last no-grad call
+        self._cache: tuple | None = None  # (key, tensors, params) of the last no-grad call
         self.reset_parameters()
         self._refresh_identity()
         self.register_load_state_dict_post_hook(lambda module, incompatible: module._refresh_identity())
@@ -190,26 +190,59 @@ class AgentLinear(nn.Module):
         """
         if self.n_groups == 1 and self.lora_A is None:
             return self.weight[0], None if self.bias is None else self.bias[0]
-        if agents is not None or torch.is_grad_enabled() or (self.lora_A is None and self.identity_groups):
-            return self.agent_weight(agents), self.agent_bias(agents)  # the last: plain per-agent weights, no work
-        own = (self.weight, self.bias, self.lora_A, self.lora_B, self.group_of_agent)
-        tensors = tuple(t for t in own if t is not None)
-        if any(t.is_inference() for t in tensors):  # no version counters to key on
-            return self.agent_weight(), self.agent_bias()
-        key = (tuple(t._version for t in tensors), self.lora_alpha, torch.is_inference_mode_enabled())
-        cache = self._cache
-        if cache is None or cache[1:4] != key or any(a is not b for a, b in zip(cache[0], tensors, strict=True)):
-            cache = self._cache = (tensors, *key, (self.agent_weight(), self.agent_bias()))
-        return cache[4]
+        if agents is not None or torch.is_grad_enabled():
+            return self.agent_weight(agents), self.agent_bias(agents)
+        return self._cached()[:2]
 
-    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
-        """`x (..., n_agents, in)`, or `(..., len(agents), in)` holding the columns of `agents` only."""
+    def agent_major_params(self, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`(weight, bias)` to apply with `apply_agent_major`: a shared layer's `(out, in)` and `(out,)`;
+        per-agent weights as transposed views `(n, in, out)` and `(n, 1, out)`, cached like `effective_params`."""
+        if not self.per_agent:
+            return self.effective_params()
+        if agents is None and not torch.is_grad_enabled():
+            return self._cached()[2:]
+        weight, bias = self.agent_weight(agents), self.agent_bias(agents)
+        return weight.transpose(1, 2), None if bias is None else bias.unsqueeze(1)
+
+    def _cached(self) -> tuple:
+        """`(weight, bias, weight (N, in, out), bias (N, 1, out))` of all agents, outside autograd."""
+        params = self._parameters  # not nn.Module's __getattr__: this runs for every layer at every rollout step
+        own = (params["weight"], params.get("bias"), params.get("lora_A"), params.get("lora_B"), self.group_of_agent)
+        key = [self.lora_alpha, torch.is_inference_mode_enabled()]
+        for t in own:
+            if t is not None:
+                if t.is_inference():  # no version counters to key on
+                    return self._all_agent_params()
+                key += (id(t), t._version)  # the cache holds `own`, so no other tensor can take these ids
+        key = tuple(key)
+        cache = self._cache
+        if cache is None or cache[0] != key:
+            cache = self._cache = (key, own, self._all_agent_params())
+        return cache[2]
+
+    def _all_agent_params(self) -> tuple:
+        weight, bias = self.agent_weight(), self.agent_bias()
+        return weight, bias, weight.transpose(1, 2), None if bias is None else bias.unsqueeze(1)
+
+    @property
+    def per_agent(self) -> bool:
+        """Whether agents use different weights (a 3-D effective weight), so the forward is a bmm."""
+        return self.n_groups > 1 or self.lora_A is not None
+
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None, agent_major: bool = False) -> torch.Tensor:
+        """`x (..., n_agents, in)`, or `(..., len(agents), in)` holding the columns of `agents` only.
+
+        `agent_major`: `x` is `(n_agents, ..., in)` instead, and so is the output; per-agent weights
+        then need no transposes (the same values, tests/test_fast_paths.py).
+        """
         n = self.n_agents if agents is None else len(agents)
-        if x.dim() < 2 or x.shape[-2] != n or x.shape[-1] != self.in_features:
+        if x.dim() < 2 or x.shape[0 if agent_major else -2] != n or x.shape[-1] != self.in_features:
+            layout = f"({n} agents, ..., " if agent_major else f"(..., {n} agents, "
             raise ValueError(
-                f"AgentLinear: input must have shape (..., {n} agents, in_features={self.in_features}), "
-                f"got {tuple(x.shape)}"
+                f"AgentLinear: input must have shape {layout}in_features={self.in_features}), got {tuple(x.shape)}"
             )
+        if agent_major:
+            return apply_agent_major(x, *self.agent_major_params(agents))
         return apply_agent_linear(x, *self.effective_params(agents))
 
     def extra_repr(self) -> str:
@@ -235,6 +268,16 @@ def apply_agent_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
         y = torch.baddbmm(bias.unsqueeze(1), rows, weight.transpose(1, 2))  # (N, M, out)
     y = y.transpose(0, 1)
     return y.reshape(*lead, n_agents, out_features)
+
+
+def apply_agent_major(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Agent-major `x (N, ..., in)` through `AgentLinear.agent_major_params`: a shared `weight (out, in)`,
+    or per-agent `weight (N, in, out)` (transposed) and `bias (N, 1, out)` in one bmm, without transposes."""
+    if weight.dim() == 2:
+        return F.linear(x, weight, bias)
+    rows = x.reshape(weight.shape[0], -1, weight.shape[1])  # (N, M, in)
+    y = torch.bmm(rows, weight) if bias is None else torch.baddbmm(bias, rows, weight)
+    return y.reshape(*x.shape[:-1], weight.shape[2])
 
 
 class AgentGRU(nn.Module):
@@ -271,46 +314,51 @@ class AgentGRU(nn.Module):
         h0: torch.Tensor,
         episode_starts: torch.Tensor | None = None,
         agents: torch.Tensor | None = None,
+        agent_major: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Run over a sequence.
 
         x: `(T, B, N, input)`; h0: `(B, N, hidden)`; episode_starts: `(T, B)` or `(T, B, N)`, 1 where
         the hidden state is reset to zero *before* step t. Returns `(outputs (T, B, N, hidden), h_T)`.
-        With `agents`, N is `len(agents)` and the columns are those agents'.
+        With `agents`, N is `len(agents)` and the columns are those agents'. With `agent_major`, x,
+        h0 and both results have the agent axis first: `(N, T, B, input)`, `(N, B, hidden)`.
         """
         n = self.n_agents if agents is None else len(agents)
-        if x.dim() != 4 or x.shape[2] != n or x.shape[3] != self.input_size:
-            raise ValueError(
-                f"AgentGRU: x must have shape (T, B, {n} agents, input_size={self.input_size}), got {tuple(x.shape)}"
-            )
-        if h0.shape != (x.shape[1], n, self.hidden_size):
-            raise ValueError(f"AgentGRU: h0 must have shape {(x.shape[1], n, self.hidden_size)}, got {tuple(h0.shape)}")
-        keep = None
+        T, B = x.shape[1:3] if agent_major else x.shape[:2]
+        if x.dim() != 4 or x.shape[:3] != ((n, T, B) if agent_major else (T, B, n)) or x.shape[3] != self.input_size:
+            layout = f"({n} agents, T, B, " if agent_major else f"(T, B, {n} agents, "
+            raise ValueError(f"AgentGRU: x must have shape {layout}input_size={self.input_size}), got {tuple(x.shape)}")
+        h_shape = (n, B, self.hidden_size) if agent_major else (B, n, self.hidden_size)
+        if h0.shape != h_shape:
+            raise ValueError(f"AgentGRU: h0 must have shape {h_shape}, got {tuple(h0.shape)}")
+        steps_keep = None
         if episode_starts is not None:
-            if episode_starts.shape not in (x.shape[:2], x.shape[:3]):
+            if episode_starts.shape not in ((T, B), (T, B, n)):
                 raise ValueError(
-                    f"AgentGRU: episode_starts must have shape {tuple(x.shape[:2])} or "
-                    f"{tuple(x.shape[:3])}, got {tuple(episode_starts.shape)}"
+                    f"AgentGRU: episode_starts must have shape {(T, B)} or {(T, B, n)}, got {tuple(episode_starts.shape)}"
                 )
             keep = 1.0 - episode_starts.to(x.dtype)
-            keep = keep.reshape(*keep.shape[:2], -1, 1)  # broadcast over agents and hidden units
+            keep = keep.reshape(T, B, -1, 1)  # broadcast over agents and hidden units
+            steps_keep = keep.permute(2, 0, 1, 3).unbind(1) if agent_major else keep.unbind(0)
 
         # unbind, not gates_x[t]: the backward of T selects would write T zero-filled copies of gates_x
-        gates_x = self.input_proj(x, agents).unbind(0)
-        steps_keep = keep.unbind(0) if keep is not None else None
-        weight, bias = self.hidden_proj.effective_params(agents)
+        gates_x = self.input_proj(x, agents, agent_major).unbind(1 if agent_major else 0)
+        if agent_major:
+            weight, bias, apply = *self.hidden_proj.agent_major_params(agents), apply_agent_major
+        else:
+            weight, bias, apply = *self.hidden_proj.effective_params(agents), apply_agent_linear
         two = 2 * self.hidden_size
         h = h0
         outputs = []
         for t, gx in enumerate(gates_x):
             if steps_keep is not None:
                 h = h * steps_keep[t]
-            gh = apply_agent_linear(h, weight, bias)
+            gh = apply(h, weight, bias)
             r, z = torch.sigmoid(gx[..., :two] + gh[..., :two]).chunk(2, dim=-1)  # gates r and z in one op
             n = torch.tanh(gx[..., two:] + r * gh[..., two:])
             h = (1.0 - z) * n + z * h
             outputs.append(h)
-        return torch.stack(outputs), h
+        return torch.stack(outputs, 1 if agent_major else 0), h
 
 
 def agent_layers(module: nn.Module) -> dict[str, AgentLinear]:

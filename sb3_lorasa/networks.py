@@ -82,9 +82,14 @@ class GaussianHead(nn.Module):
         weight, _ = self.std_logit.effective_params(agents)
         return F.logsigmoid(weight[..., 0]) + math.log(STD_SCALE)
 
-    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = self.mean(x, agents)
-        return mean, self.log_std(agents).expand_as(mean)
+    def forward(
+        self, x: torch.Tensor, agents: torch.Tensor | None = None, agent_major: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.mean(x, agents, agent_major)
+        log_std = self.log_std(agents)
+        if agent_major and log_std.dim() == 2:  # (n, A) -> (n, 1, ..., 1, A)
+            log_std = log_std.reshape(len(log_std), *[1] * (mean.dim() - 2), -1)
+        return mean, log_std.expand_as(mean)
 
 
 class RecurrentActor(nn.Module):
@@ -145,16 +150,25 @@ class RecurrentActor(nn.Module):
         agents do not interact, so each column equals its column of the full forward.
         """
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
-        x = self.obs_norm(torch.cat([obs, ids.expand(*obs.shape[:-1], self.n_agents)], dim=-1))
-        x = torch.relu(self.fc1(x, agents))
-        x = torch.relu(self.fc2(x, agents))
-        x = torch.relu(self.fc3(x, agents))
-        x, hidden = self.gru(x, hidden, episode_starts, agents)
-        x = torch.relu(self.fc6(self.gru_norm(x), agents))
-        if self.discrete:
-            return self.head(x, agents), None, hidden
-        mean, log_std = self.head(x, agents)
-        return mean, log_std, hidden
+        x = torch.cat([obs, ids.expand(*obs.shape[:-1], self.n_agents)], dim=-1)
+        # Outside autograd (rollouts, evaluation), with per-agent trunk weights (NPS, SePS, adapters,
+        # merged), the actor runs agent-major, (N, T, B, features): each layer is one bmm without
+        # transposes, with the same values. Training keeps (T, B, N): there the weight gradients of
+        # NPS would differ in rounding. PS always keeps (T, B, N).
+        major = not torch.is_grad_enabled() and any(layer.per_agent for layer in (self.fc1, self.fc2, self.fc3))
+        if major:
+            x, hidden = x.permute(2, 0, 1, 3), hidden.transpose(0, 1)
+        x = self.obs_norm(x)
+        x = torch.relu(self.fc1(x, agents, major))
+        x = torch.relu(self.fc2(x, agents, major))
+        x = torch.relu(self.fc3(x, agents, major))
+        x, hidden = self.gru(x, hidden, episode_starts, agents, major)
+        x = torch.relu(self.fc6(self.gru_norm(x), agents, major))
+        out, log_std = (self.head(x, agents, major), None) if self.discrete else self.head(x, agents, major)
+        if major:  # back to (T, B, N, ...)
+            out, hidden = out.permute(1, 2, 0, 3).contiguous(), hidden.transpose(0, 1)
+            log_std = None if log_std is None else log_std.permute(1, 2, 0, 3)
+        return out, log_std, hidden
 
 
 class Critic(nn.Module):
