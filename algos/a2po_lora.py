@@ -207,6 +207,8 @@ class Args:
     """torch.backends.cudnn.deterministic"""
     threads: int = 1
     """torch CPU threads (small networks run fastest on one)"""
+    compile: bool = False
+    """torch.compile the actor's forward in the update (opt-in: measured in README, Training speed)"""
     progress_bar: bool = True
     """show a progress bar (otherwise SB3's logger prints a table per iteration)"""
     track: bool = False
@@ -335,7 +337,7 @@ def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[i
         args.sharing,
         clusters,
         args.squash_actions,
-    ).to(device)
+    ).to(device).compile_update(args.compile)
 
 
 def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
@@ -674,9 +676,7 @@ def main(args: Args) -> Path:
                 state = torch.as_tensor(next_obs["state"], device=device)
                 masks = next_obs.get("action_mask")
                 with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
-                    out, log_std, new_hidden = actor(
-                        obs[None], hidden, torch.as_tensor(next_starts, device=device)[None]
-                    )
+                    out, log_std, new_hidden = actor(obs[None], hidden, torch.tensor(next_starts[None], device=device))
                     actions, log_probs = sample_actions(  # the same draws as action_distribution's objects
                         out[0],
                         None if log_std is None else log_std[0],

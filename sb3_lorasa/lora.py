@@ -334,9 +334,8 @@ class AgentGRU(nn.Module):
         steps_keep = None
         if episode_starts is not None:
             if episode_starts.shape not in ((T, B), (T, B, n)):
-                raise ValueError(
-                    f"AgentGRU: episode_starts must have shape {(T, B)} or {(T, B, n)}, got {tuple(episode_starts.shape)}"
-                )
+                shapes, got = f"{(T, B)} or {(T, B, n)}", tuple(episode_starts.shape)
+                raise ValueError(f"AgentGRU: episode_starts must have shape {shapes}, got {got}")
             keep = 1.0 - episode_starts.to(x.dtype)
             keep = keep.reshape(T, B, -1, 1)  # broadcast over agents and hidden units
             steps_keep = keep.permute(2, 0, 1, 3).unbind(1) if agent_major else keep.unbind(0)

@@ -133,6 +133,14 @@ class RecurrentActor(nn.Module):
         else:
             self.head = GaussianHead(hidden_size, action_dim, n_agents, n_head, head_groups)
 
+        self.compiled_forward = None
+
+    def compile_update(self, enabled: bool = True) -> RecurrentActor:
+        """`--compile`: calls under autograd (the update) run the forward through `torch.compile`;
+        calls without autograd (rollouts, evaluation) stay eager, with the cached per-agent weights."""
+        self.compiled_forward = torch.compile(RecurrentActor.forward) if enabled else None
+        return self
+
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.zeros(batch, self.n_agents, self.hidden_size, device=device)
 
@@ -149,6 +157,8 @@ class RecurrentActor(nn.Module):
         `agents` (indices): obs and hidden hold only these agents' columns, and so do the outputs;
         agents do not interact, so each column equals its column of the full forward.
         """
+        if self.compiled_forward is not None and torch.is_grad_enabled() and not torch.compiler.is_compiling():
+            return self.compiled_forward(self, obs, hidden, episode_starts, agents)
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
         x = torch.cat([obs, ids.expand(*obs.shape[:-1], self.n_agents)], dim=-1)
         # Outside autograd (rollouts, evaluation), with per-agent trunk weights (NPS, SePS, adapters,

@@ -13,8 +13,8 @@ from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
-from sb3_lorasa.common import action_distribution, flat_actions, sample_actions
-from sb3_lorasa.lora import AgentLinear, add_lora, merge_lora
+from sb3_lorasa.common import action_distribution, action_log_probs, flat_actions, sample_actions
+from sb3_lorasa.lora import AgentGRU, AgentLinear, add_lora, merge_lora
 from sb3_lorasa.networks import Critic, RecurrentActor
 
 N, OBS, ACT, H = 4, 7, 5, 16
@@ -220,3 +220,94 @@ def test_buffer_chunks_of_one_agent_are_the_columns_of_the_full_chunks():
         assert torch.equal(o.action_masks, f.action_masks[:, :, [2]])
         assert torch.equal(o.hidden, f.hidden[:, [2]])
         assert torch.equal(o.states, f.states) and torch.equal(o.episode_starts, f.episode_starts)
+
+
+# ---- the agent-major rollout forward ------------------------------------------------------------
+@pytest.mark.parametrize("sharing", ["ps", "nps", "mtl", "seps"])
+@pytest.mark.parametrize("lora", [False, True])
+@pytest.mark.parametrize("discrete", [True, False])
+def test_agent_major_forward_equals_the_training_layout_bit_for_bit(sharing, lora, discrete):
+    """Outside autograd the actor runs agent-major when its trunk has per-agent weights; the
+    outputs are the autograd forward's (time-major, `(T, B, N)`) to the last bit, also on a subset."""
+    actor, (obs, hidden, starts) = actor_and_inputs(sharing, lora, discrete)
+    assert actor.fc1.per_agent == (sharing in ("nps", "seps") or lora)
+    for agents in (None, torch.tensor([3, 1])):
+        columns = slice(None) if agents is None else agents
+        inputs = (obs[:, :, columns], hidden[:, columns], starts)
+        expected = [t.detach() for t in outputs(actor, inputs, agents)]
+        for mode in (torch.no_grad, torch.inference_mode):
+            with mode():
+                for e, a in zip(expected, outputs(actor, inputs, agents), strict=True):
+                    assert torch.equal(a, e) and a.shape == e.shape
+
+
+@pytest.mark.parametrize("lora", [False, True])
+def test_agent_major_layer_and_gru_equal_the_plain_layout(lora):
+    torch.manual_seed(0)
+    layer = AgentLinear(6, 5, N, n_groups=2, group_of_agent=[0, 1, 1, 0])
+    gru = AgentGRU(6, H, N, n_groups=N)
+    if lora:
+        layer.add_lora(2)
+        gru.input_proj.add_lora(2)
+        randomise(layer)
+        randomise(gru)
+    x, h0, starts = torch.randn(5, 3, N, 6), torch.randn(3, N, H), (torch.rand(5, 3) < 0.3).float()
+    with torch.no_grad():
+        assert torch.equal(layer(x.permute(2, 0, 1, 3), agent_major=True), layer(x).permute(2, 0, 1, 3))
+        outs, h = gru(x.permute(2, 0, 1, 3), h0.transpose(0, 1), starts, agent_major=True)
+        expected_outs, expected_h = gru(x, h0, starts)
+    assert torch.equal(outs, expected_outs.permute(2, 0, 1, 3)) and torch.equal(h, expected_h.transpose(0, 1))
+    with pytest.raises(ValueError, match="agents"):
+        layer(x, agent_major=True)
+
+
+# ---- log-probs without distribution objects ---------------------------------------------------------
+@pytest.mark.parametrize("kind", ["categorical", "masked", "gaussian"])
+def test_action_log_probs_equal_sb3_log_probs(kind):
+    torch.manual_seed(0)
+    out = torch.randn(4, 6, N, ACT) * 3
+    log_std = None if kind != "gaussian" else (torch.randn(N, ACT) * 0.5).expand_as(out)
+    masks = (torch.rand(4, 6, N, ACT) < 0.6).float() if kind == "masked" else None
+    if masks is not None:
+        masks[..., 0] = 1.0
+    dist = action_distribution(out, log_std, masks)
+    actions = dist.get_actions()
+    expected = dist.log_prob(actions).reshape(4, 6, N)
+    shaped = actions.reshape(4, 6, N) if log_std is None else actions.reshape(4, 6, N, ACT)
+    stored = shaped.float() if log_std is None else shaped  # SB3's buffer stores discrete actions as floats
+    assert torch.equal(action_log_probs(out, log_std, masks, stored), expected)
+
+
+def test_chunked_fields_are_cut_once_and_refreshed_when_the_buffer_changes():
+    T, E, L = 10, 2, 5
+    rng = np.random.default_rng(0)
+    buffer = MultiAgentRolloutBuffer(T, E, N, OBS, 9, spaces.Discrete(ACT), H, 0.99, 0.95)
+
+    def fill() -> None:
+        buffer.reset()
+        for _ in range(T):
+            buffer.add_step(
+                rng.normal(size=(E, N, OBS)).astype(np.float32),
+                rng.integers(ACT, size=(E, N)),
+                rng.normal(size=(E, N)).astype(np.float32),
+                np.zeros(E, np.float32),
+                torch.randn(E, N),
+                torch.randn(E, N),
+                torch.randn(E, N),
+                rng.normal(size=(E, 9)).astype(np.float32),
+                np.ones((E, N), np.float32),
+                np.ones((E, N, ACT), np.float32),
+                torch.randn(E, N, H),
+            )
+        buffer.compute_returns_and_advantage(torch.zeros(E * N), np.zeros(E * N))
+
+    fill()
+    first = buffer.chunked_fields(L)
+    assert buffer.chunked_fields(L) is first  # the epochs and turns of one update share it
+    assert torch.equal(first["obs"], torch.as_tensor(buffer.chunked(buffer.per_agent(buffer.observations), L)))
+    returns = first["returns"].clone()
+    buffer.compute_returns_and_advantage(torch.ones(E * N), np.zeros(E * N))
+    assert not torch.equal(buffer.chunked_fields(L)["returns"], returns)
+    fill()
+    assert buffer.chunked_fields(L) is not first
+    assert torch.equal(buffer.chunked_fields(L)["obs"], buffer.chunked(buffer.per_agent(buffer.observations), L))
