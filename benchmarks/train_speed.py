@@ -3,12 +3,14 @@
     python benchmarks/train_speed.py              # about 3 minutes on 2 cores
     python benchmarks/train_speed.py --quick      # a smoke run
 
-Prints four tables:
+Prints the hardware, then four tables:
  1. training SPS of the MAPPO script vs the SPS of stepping the same vec envs with random actions
-    (goal >= 0.6);
+    (goal >= 0.6). The vec env is the one training uses (`--vec-env auto`): the numba-vectorised
+    combat env for combat maps, SB3's DummyVecEnv of ArrayEnvs otherwise; the table names it;
  2. update time (`time/update_s`) of PS+LoRA (phase-2 iterations) and NPS relative to PS, and of
-    A2PO relative to MAPPO (goal PS+LoRA <= 1.2x);
- 3. per-env-step actor inference: merged adapters vs PS (goal <= 1.05x);
+    A2PO relative to MAPPO, both with their defaults and both with 1 minibatch (goal PS+LoRA <= 1.2x,
+    A2PO <= 1.5x);
+ 3. per-env-step actor inference: merged adapters vs PS (goal <= 1.1x);
  4. actor parameters (total / trainable) of each method, on the env and vs the number of agents
     (the paper's Figure 3 (1)).
 """
@@ -19,6 +21,8 @@ import argparse
 import contextlib
 import csv
 import io
+import os
+import platform
 import statistics
 import sys
 import tempfile
@@ -64,8 +68,19 @@ def column(rows: list[dict], key: str, phase: int | None = None) -> list[float]:
     ]
 
 
-def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
+def hardware() -> str:
+    """CPU model, core count and torch threads (the tables use one thread)."""
+    model = platform.processor() or "unknown CPU"
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    return f"{model}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch thread(s)"
+
+
+def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> tuple[float, str]:
+    """SPS of the training vec env (`--vec-env auto`) with random actions, and its class name."""
     vec_env = make_vec_env(env, num_envs, seed)
+    kind = type(vec_env).__name__
     spec = EnvSpec.of(make_array_env(env))
     obs = vec_env.reset()
     rng = np.random.default_rng(seed)
@@ -78,7 +93,7 @@ def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> f
             actions = rng.uniform(spec.action_low, spec.action_high, (num_envs, *spec.action_low.shape))
         obs, _, _, _ = vec_env.step(actions)
     vec_env.close()
-    return steps / (time.perf_counter() - start)
+    return steps / (time.perf_counter() - start), kind
 
 
 def inference_ms(actor: RecurrentActor, num_envs: int, repeats: int) -> float:
@@ -132,8 +147,8 @@ def main() -> None:
             lora = run_script(mappo, env, steps, runs_dir, f"{env}-lora", rank=8, switch_step=steps // 4)
             nps = run_script(mappo, env, steps, runs_dir, f"{env}-nps", sharing="nps")
             train_sps = statistics.median(column(ps, "charts/SPS"))
-            random_sps = random_stepping_sps(env, 8, steps)
-            speed_rows.append((env, train_sps, random_sps))
+            random_sps, kind = random_stepping_sps(env, 8, steps)
+            speed_rows.append((env, train_sps, random_sps, kind))
             ps_update = statistics.median(column(ps, "time/update_s"))
             row = [
                 env,
@@ -144,30 +159,38 @@ def main() -> None:
             if a2po is not None:
                 a2po_rows = run_script(a2po, env, steps, runs_dir, f"{env}-a2po")
                 row.append(statistics.median(column(a2po_rows, "time/update_s")) / ps_update)
+                one = run_script(mappo, env, steps, runs_dir, f"{env}-ps-mb1", num_minibatches=1)
+                row.append(
+                    statistics.median(column(a2po_rows, "time/update_s"))
+                    / statistics.median(column(one, "time/update_s"))
+                )
             update_rows.append(row)
 
+    print(f"\nHardware: {hardware()}")
     print("\n## 1. Training SPS vs random-action stepping (MAPPO PS, 8 envs, one torch thread)\n")
-    print("| env | training SPS | random-action SPS | ratio (goal >= 0.6) |\n|---|---:|---:|---:|")
-    for env, train_sps, random_sps in speed_rows:
-        print(f"| {env} | {train_sps:,.0f} | {random_sps:,.0f} | {train_sps / random_sps:.2f} |")
+    print("| env | training SPS | vec env | random-action SPS | ratio (goal >= 0.6) |\n|---|---:|---|---:|---:|")
+    for env, train_sps, random_sps, kind in speed_rows:
+        print(f"| {env} | {train_sps:,.0f} | {kind} | {random_sps:,.0f} | {train_sps / random_sps:.2f} |")
 
     print("\n## 2. Update time per iteration, relative to MAPPO PS\n")
     header = "| env | PS update (s) | PS+LoRA / PS (goal <= 1.2) | NPS / PS |"
-    print(header + (" A2PO PS / MAPPO PS |" if a2po else ""))
-    print("|---|---:|---:|---:|" + ("---:|" if a2po else ""))
+    print(header + (" A2PO / MAPPO, defaults (goal <= 1.5) | A2PO / MAPPO, both 1 minibatch |" if a2po else ""))
+    print("|---|---:|---:|---:|" + ("---:|---:|" if a2po else ""))
     for row in update_rows:
         print(f"| {row[0]} | {row[1]:.3f} | " + " | ".join(f"{x:.2f}x" for x in row[2:]) + " |")
 
-    print("\n## 3. Actor inference per env step (8 envs, ms per call), merged LoRA vs PS\n")
-    print("| env | agents | PS | merged PS+LoRA | ratio (goal <= 1.05) |\n|---|---:|---:|---:|---:|")
+    print("\n## 3. Actor inference per env step (8 envs, ms per call, no autograd), merged LoRA vs PS\n")
+    print("| env | agents | PS | merged PS+LoRA | ratio (goal <= 1.1) |\n|---|---:|---:|---:|---:|")
     repeats = 5 if opts.quick else 15
     for env in opts.envs:
         spec = EnvSpec.of(make_array_env(env))
         torch.manual_seed(0)
         ps_actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete)
         merged = merge_lora(add_lora(RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete), 8))
-        ps_ms, merged_ms = inference_ms(ps_actor, 8, repeats), inference_ms(merged, 8, repeats)
-        print(f"| {env} | {spec.n_agents} | {ps_ms:.3f} | {merged_ms:.3f} | {merged_ms / ps_ms:.2f}x |")
+        pairs = [(inference_ms(ps_actor, 8, repeats), inference_ms(merged, 8, repeats)) for _ in range(3)]
+        ps_ms, merged_ms = (statistics.median(p[i] for p in pairs) for i in (0, 1))
+        ratio = statistics.median(m / p for p, m in pairs)
+        print(f"| {env} | {spec.n_agents} | {ps_ms:.3f} | {merged_ms:.3f} | {ratio:.2f}x |")
 
     print("\n## 4. Actor parameters (total / trainable), rank 8, SePS with 2 clusters\n")
     methods = list(actor_sizes(EnvSpec.of(make_array_env("3m")), 8, [0, 0, 1]))

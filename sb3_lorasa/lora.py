@@ -109,6 +109,12 @@ class AgentLinear(nn.Module):
         self._refresh_identity()
         self.register_load_state_dict_post_hook(lambda module, incompatible: module._refresh_identity())
 
+    def __getstate__(self) -> dict:
+        # The cache is not state: copies (merge_lora's deepcopy) and pickles leave it out. It may hold
+        # views of a parameter made in inference mode, which torch forbids touching once the
+        # optimiser has changed the parameter.
+        return {**super().__getstate__(), "_cache": None}
+
     def _refresh_identity(self) -> None:
         """Note whether agent i uses group i, so the forward can skip gathering `weight[group_of_agent]`."""
         self.identity_groups = bool(torch.equal(self.group_of_agent.cpu(), torch.arange(self.n_agents)))

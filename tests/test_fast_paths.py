@@ -311,3 +311,19 @@ def test_chunked_fields_are_cut_once_and_refreshed_when_the_buffer_changes():
     fill()
     assert buffer.chunked_fields(L) is not first
     assert torch.equal(buffer.chunked_fields(L)["obs"], buffer.chunked(buffer.per_agent(buffer.observations), L))
+
+
+@pytest.mark.parametrize("sharing", ["nps", "seps"])
+def test_copy_after_an_optimiser_step_leaves_the_cache_behind(sharing):
+    """The cache may hold inference-mode views of a parameter; once the optimiser has changed the
+    parameter torch forbids touching them, so copies (evaluation's merge_lora) must not carry them."""
+    actor, inputs = actor_and_inputs(sharing, lora=False)
+    with torch.inference_mode():
+        outputs(actor, inputs)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=0.05)
+    sum(t.square().mean() for t in outputs(actor, inputs)).backward()
+    optimizer.step()
+    expected = [t.detach() for t in outputs(actor, inputs)]
+    with torch.inference_mode():
+        for e, a in zip(expected, outputs(merge_lora(actor), inputs), strict=True):
+            assert torch.equal(a, e)
