@@ -130,6 +130,12 @@ def test_bad_flags_raise_config_error(tmp_path, overrides, message):
     assert message in str(err.value)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the refusal on a machine without CUDA")
+def test_device_cuda_without_a_gpu_is_a_one_line_error(tmp_path):
+    with pytest.raises(ConfigError, match="--device cuda: no CUDA device is available"):
+        mappo.main(quick_args(tmp_path, COMBAT, "cuda", device="cuda"))
+
+
 def test_checkpoint_from_another_env_is_refused(tmp_path):
     ps_dir = mappo.main(quick_args(tmp_path, COMBAT, "3m-ps", total_timesteps=200))
     with pytest.raises(ConfigError, match="does not match: env is '3m'"):
