@@ -93,6 +93,7 @@ from sb3_lorasa.common import (
     GracefulInterrupt,
     ValueNormalizer,
     action_distribution,
+    action_log_probs,
     check_compatible,
     env_snapshot,
     evaluate,
@@ -210,6 +211,8 @@ class Args:
     """torch.backends.cudnn.deterministic"""
     threads: int = 1
     """torch CPU threads (small networks run fastest on one)"""
+    compile: bool = False
+    """torch.compile the actor's forward in the update (opt-in: measured in README, Training speed)"""
     progress_bar: bool = True
     """show a progress bar (otherwise SB3's logger prints a table per iteration)"""
     track: bool = False
@@ -342,7 +345,7 @@ def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[i
         args.sharing,
         clusters,
         args.squash_actions,
-    ).to(device)
+    ).to(device).compile_update(args.compile)
 
 
 def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
@@ -487,13 +490,12 @@ def rollout_log_probs(
 ) -> np.ndarray:
     """[14] Log-probs `(T, E, N)` of the stored actions, under the current actor for `agents` (default all; the
     others keep their rollout log-probs): every chunk in one batched forward, from the stored hidden states."""
-    # A private generator: the chunks' order does not matter here, and the global RNG stream stays MAPPO's.
-    mb = next(buffer.recurrent_chunks(chunk_len, 1, torch.Generator().manual_seed(0), device=device, agents=agents))
-    out, log_std, _ = actor(mb.obs, mb.hidden, mb.episode_starts, mb.agents)
-    log_probs, current = torch.empty_like(mb.old_log_probs), buffer.per_agent(buffer.log_probs).copy()
-    dist = action_distribution(out, log_std, mb.action_masks)
-    log_probs[:, mb.index] = dist.log_prob(flat_actions(mb.actions, discrete)).reshape(mb.alive.shape)
-    current[..., slice(None) if agents is None else agents] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
+    cols = torch.arange(actor.n_agents, device=device) if agents is None else torch.as_tensor(agents, device=device)
+    chunks = buffer.chunked_fields(chunk_len, device)  # cut once per rollout, shared with the update's minibatches
+    obs, actions, masks = (v if v is None else v.index_select(2, cols) for v in buffer.agent_fields(chunks))
+    out, log_std, _ = actor(obs, chunks["hidden"].index_select(1, cols), chunks["episode_starts"], cols)
+    log_probs, current = action_log_probs(out, log_std, masks, actions), buffer.per_agent(buffer.log_probs).copy()
+    current[..., cols.cpu().numpy()] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
     return current
 
 
@@ -685,9 +687,7 @@ def main(args: Args) -> Path:
                 state = torch.as_tensor(next_obs["state"], device=device)
                 masks = next_obs.get("action_mask")
                 with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
-                    out, log_std, new_hidden = actor(
-                        obs[None], hidden, torch.as_tensor(next_starts, device=device)[None]
-                    )
+                    out, log_std, new_hidden = actor(obs[None], hidden, torch.tensor(next_starts[None], device=device))
                     actions, log_probs = sample_actions(  # the same draws as action_distribution's objects
                         out[0],
                         None if log_std is None else log_std[0],
