@@ -233,16 +233,17 @@ MAMUJOCO_DEFAULTS = dict(
     update_epochs=5,
     ent_coef=0.0,
 )
-# Combat maps: 4 minibatches as well. The paper's SMAC rollouts are 32000 steps per update, ours 800
-# (8 envs x 100 steps), and with 1 minibatch PPO took 5 Adam steps per update. Measured side by
-# side at the default 500k steps (MAPPO PS, seed 1, greedy eval over 32 episodes): 3m reached 0.97
-# at 100k and 1.0 from 200k with 4 minibatches; with 1 it stayed at 0.5-0.7 through 1.1M steps
-# (10-episode evals; 0.74 over 200 episodes at 500k, seeds 1 and 2). 15 epochs of 1 minibatch
-# (MAPPO's SMAC setting) also solved 3m (1.0 at 200k) at about 3x the update time.
+# Combat maps: 1 minibatch, measured side by side at the default 500k steps (MAPPO PS, greedy eval
+# over 32 episodes, seeds 1 / 2, final win rate and mean over the 10 evals): 3m 1.00 / 0.88 and
+# 0.94 / 0.81 with 1 minibatch, 1.00 / 0.84 and 0.93 / 0.75 with 4; 2s3z 1.00 / 1.00 and 0.88 /
+# 0.77 with 1, 1.00 / 1.00 and 0.90 / 0.85 with 4. Learning is the same within the noise, and 4
+# minibatches take about 1.6x the time per env step on 3m. On the old start layout (columns 1.5
+# apart) 4 minibatches had mattered: 3m reached 0.97 at 100k with 4 and stayed at 0.5-0.7 through
+# 1.1M steps with 1.
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,
-    num_minibatches=4,
+    num_minibatches=1,
     learning_rate=5e-4,
     gae_lambda=0.95,
     update_epochs=5,

@@ -193,9 +193,9 @@ def train_with_defaults(tmp_path: Path, env: str, total_timesteps: int) -> list[
 @pytest.mark.slow
 def test_ps_learns_3m(tmp_path):
     """PS reaches a greedy win rate of at least 0.8 on 3m, SMAC's easiest map, within 300k env
-    steps (about 2 minutes on one core). Measured with seed 1 and the default 4 minibatches: 1.0
-    from 100k on (32 episodes per evaluation). Before the start layout and the minibatches changed,
-    3m stayed at 0.5-0.7 through 1.1M steps, so this catches a regression of the combat path.
+    steps (about 2 minutes on one core). Measured with seed 1: 0.81 at 100k, 1.0 from 150k on (32
+    episodes per evaluation). Before the start layout changed, 3m stayed at 0.5-0.7 through 1.1M
+    steps, so this catches a regression of the combat path.
     """
     assert last(train_with_defaults(tmp_path, "3m", 300_000), "eval/win_rate") >= 0.8
 
@@ -203,8 +203,8 @@ def test_ps_learns_3m(tmp_path):
 @pytest.mark.slow
 def test_ps_learns_2s3z(tmp_path):
     """PS reaches a greedy win rate of at least 0.8 on 2s3z within 300k env steps (about 3 minutes
-    on one core). Measured with seed 1 and the default 4 minibatches: 0.75 at 100k, 1.0 at 200k and
-    300k (32 episodes per evaluation; 3 seeds: 0.99 at 500k, see the README).
+    on one core). Measured with seed 1: 1.0 at 100k, 0.84 at 150k, 1.0 from 200k on (32 episodes
+    per evaluation).
     """
     assert last(train_with_defaults(tmp_path, "2s3z", 300_000), "eval/win_rate") >= 0.8
 
