@@ -191,26 +191,32 @@ def test_subset_critic_equals_the_full_critic():
         torch.testing.assert_close(p.grad, g, rtol=1e-5, atol=1e-6)
 
 
-def test_buffer_chunks_of_one_agent_are_the_columns_of_the_full_chunks():
-    T, E, L = 20, 3, 5
-    rng = np.random.default_rng(0)
-    buffer = MultiAgentRolloutBuffer(T, E, N, OBS, 9, spaces.Discrete(ACT), H, 0.99, 0.95)
+def fill_buffer(buffer: MultiAgentRolloutBuffer, rng: np.random.Generator, random_masks: bool) -> None:
+    """Fill `buffer` with random steps (episode ends, deaths and action masks random or none)."""
+    T, E = buffer.buffer_size, buffer.num_envs
     buffer.reset()
     for _ in range(T):
         buffer.add_step(
             rng.normal(size=(E, N, OBS)).astype(np.float32),
             rng.integers(ACT, size=(E, N)),
             rng.normal(size=(E, N)).astype(np.float32),
-            (rng.random(E) < 0.1).astype(np.float32),
+            (rng.random(E) < (0.1 if random_masks else 0.0)).astype(np.float32),
             torch.randn(E, N),
             torch.randn(E, N),
             torch.randn(E, N),
             rng.normal(size=(E, 9)).astype(np.float32),
-            (rng.random((E, N)) < 0.9).astype(np.float32),
-            (rng.random((E, N, ACT)) < 0.7).astype(np.float32),
+            (rng.random((E, N)) < (0.9 if random_masks else 1.0)).astype(np.float32),
+            (rng.random((E, N, ACT)) < (0.7 if random_masks else 1.0)).astype(np.float32),
             torch.randn(E, N, H),
         )
     buffer.compute_returns_and_advantage(torch.zeros(E * N), np.zeros(E * N))
+
+
+def test_buffer_chunks_of_one_agent_are_the_columns_of_the_full_chunks():
+    T, E, L = 20, 3, 5
+    rng = np.random.default_rng(0)
+    buffer = MultiAgentRolloutBuffer(T, E, N, OBS, 9, spaces.Discrete(ACT), H, 0.99, 0.95)
+    fill_buffer(buffer, rng, random_masks=True)
     full = list(buffer.recurrent_chunks(L, 2, torch.Generator().manual_seed(3)))
     one = list(buffer.recurrent_chunks(L, 2, torch.Generator().manual_seed(3), agents=[2]))
     for f, o in zip(full, one, strict=True):
@@ -283,32 +289,14 @@ def test_chunked_fields_are_cut_once_and_refreshed_when_the_buffer_changes():
     rng = np.random.default_rng(0)
     buffer = MultiAgentRolloutBuffer(T, E, N, OBS, 9, spaces.Discrete(ACT), H, 0.99, 0.95)
 
-    def fill() -> None:
-        buffer.reset()
-        for _ in range(T):
-            buffer.add_step(
-                rng.normal(size=(E, N, OBS)).astype(np.float32),
-                rng.integers(ACT, size=(E, N)),
-                rng.normal(size=(E, N)).astype(np.float32),
-                np.zeros(E, np.float32),
-                torch.randn(E, N),
-                torch.randn(E, N),
-                torch.randn(E, N),
-                rng.normal(size=(E, 9)).astype(np.float32),
-                np.ones((E, N), np.float32),
-                np.ones((E, N, ACT), np.float32),
-                torch.randn(E, N, H),
-            )
-        buffer.compute_returns_and_advantage(torch.zeros(E * N), np.zeros(E * N))
-
-    fill()
+    fill_buffer(buffer, rng, random_masks=False)
     first = buffer.chunked_fields(L)
     assert buffer.chunked_fields(L) is first  # the epochs and turns of one update share it
     assert torch.equal(first["obs"], torch.as_tensor(buffer.chunked(buffer.per_agent(buffer.observations), L)))
     returns = first["returns"].clone()
     buffer.compute_returns_and_advantage(torch.ones(E * N), np.zeros(E * N))
     assert not torch.equal(buffer.chunked_fields(L)["returns"], returns)
-    fill()
+    fill_buffer(buffer, rng, random_masks=False)
     assert buffer.chunked_fields(L) is not first
     assert torch.equal(buffer.chunked_fields(L)["obs"], buffer.chunked(buffer.per_agent(buffer.observations), L))
 
