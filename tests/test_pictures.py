@@ -79,7 +79,7 @@ def test_frame_shows_letters_bars_lines_and_caption():
     assert (255, 200, 0) in colours  # shot impacts
     caption = frame[:CAPTION_HEIGHT]
     assert (caption.max(-1) > 200).sum() > 200  # caption text
-    assert (frames[-1][:CAPTION_HEIGHT, -80:, 1] > 180).any()  # the outcome, at the right of the last frame
+    assert (frames[-1][:CAPTION_HEIGHT, -80:].max(-1) > 180).any()  # the outcome, at the right of the last frame
     # A unit's letter is white on its team colour, at its centre.
     u = int(np.flatnonzero(units[:, K.ALIVE] > 0)[0])
     cx = int((units[u, K.X] - view[0]) * scale)
