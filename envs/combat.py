@@ -20,12 +20,12 @@ Simplifications (SC2 is far richer): an open square arena without terrain; no pr
 land at the end of the tick they are fired in); collisions are a pairwise push-apart of ground
 units; the colossus beam hits every ground enemy within 0.5 of a 3-unit segment through its
 target, perpendicular to the shot; medivacs heal 9 hp/s for 1 energy per 3 hp; zealots, colossi
-and marauders cannot shoot air (the medivac). Each army starts as SMAClite lays out SMAC's maps: a square
-block of touching units (`square_block`), 14 from the other army's centre (SMAClite's group
-centres, beyond sight range), with the types listed first (stalkers, colossi, medivacs) at the
-back; the block's y and each unit are jittered by the seed. SMAC's exact layouts are not known
-here, and the layout moves the scripted teams' win rates (benchmarks/combat_calibration.py) by
-tens of points; the README compares the layouts we tried.
+and marauders cannot shoot air (the medivac). Each army starts as SMAClite lays out SMAC's
+maps: a square block of touching units (`square_block`), 14 from the other army's centre
+(SMAClite's group centres, beyond sight range), with the types listed first (stalkers, colossi,
+medivacs) at the back; the block's y and each unit are jittered by the seed. SMAC's exact layouts
+are not known here, and the layout moves the scripted teams' win rates
+(benchmarks/combat_calibration.py) by tens of points; the README compares the layouts we tried.
 
 The built-in enemy follows SC2's per-unit targeting, as SMAC's maps set it up:
 - at reset every enemy gets one attack-move order toward the centre of the allies' start; nothing
