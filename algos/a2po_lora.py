@@ -486,15 +486,20 @@ def from_chunks(array: np.ndarray, num_envs: int) -> np.ndarray:
 
 @torch.inference_mode()
 def rollout_log_probs(
-    actor: RecurrentActor, buffer: MultiAgentRolloutBuffer, chunk_len: int, discrete: bool, device, agents=None
+    actor: RecurrentActor,
+    buffer: MultiAgentRolloutBuffer,
+    chunk_len: int,
+    device: torch.device,
+    agents: np.ndarray | list[int] | None = None,
 ) -> np.ndarray:
-    """[14] Log-probs `(T, E, N)` of the stored actions, under the current actor for `agents` (default all; the
-    others keep their rollout log-probs): every chunk in one batched forward, from the stored hidden states."""
+    """[14] Log-probs `(T, E, N)` of the stored actions: under the current actor for `agents` (default
+    all), the rollout's for the others. Every chunk in one batched forward, from the stored hidden states."""
     cols = torch.arange(actor.n_agents, device=device) if agents is None else torch.as_tensor(agents, device=device)
-    chunks = buffer.chunked_fields(chunk_len, device)  # cut once per rollout, shared with the update's minibatches
+    chunks = buffer.chunked_fields(chunk_len, device)  # cut once per rollout, shared with the minibatches
     obs, actions, masks = (v if v is None else v.index_select(2, cols) for v in buffer.agent_fields(chunks))
     out, log_std, _ = actor(obs, chunks["hidden"].index_select(1, cols), chunks["episode_starts"], cols)
-    log_probs, current = action_log_probs(out, log_std, masks, actions), buffer.per_agent(buffer.log_probs).copy()
+    log_probs = action_log_probs(out, log_std, masks, actions)
+    current = buffer.per_agent(buffer.log_probs).copy()
     current[..., cols.cpu().numpy()] = from_chunks(log_probs.cpu().numpy(), buffer.num_envs)
     return current
 
@@ -745,7 +750,7 @@ def main(args: Args) -> Path:
                     updated[agent] = True
                     if preceding.any():  # [14] the already-updated agents' ratios under the current policy
                         current = rollout_log_probs(
-                            actor, buffer, args.chunk_len, spec.discrete, device, np.flatnonzero(preceding)
+                            actor, buffer, args.chunk_len, device, np.flatnonzero(preceding)
                         )
                         log_ratios = (current - buffer.per_agent(buffer.log_probs)) * buffer.alive
                         ratio_product = preceding_ratio(log_ratios, preceding)

@@ -141,7 +141,7 @@ def test_chunk_layout_and_recomputed_log_probs_match_the_rollout():
     np.testing.assert_allclose(a2po.from_chunks(a2po.to_chunks(stored, L), E), stored)
     for mb in buffer.recurrent_chunks(L, 3):
         np.testing.assert_array_equal(a2po.to_chunks(stored, L)[:, mb.index], mb.old_log_probs.numpy())
-    recomputed = a2po.rollout_log_probs(actor, buffer, L, True, torch.device("cpu"))
+    recomputed = a2po.rollout_log_probs(actor, buffer, L, torch.device("cpu"))
     np.testing.assert_allclose(recomputed, stored, atol=1e-5)
 
 
