@@ -94,22 +94,14 @@ def _jitter(units: np.ndarray, first: int, n: int, c: Config, noise: np.ndarray,
 
 @njit(cache=True)
 def place_armies(units: np.ndarray, stats: np.ndarray, c: Config, noise: np.ndarray, k: int) -> int:
-    """CombatEnv.reset's unit table from the draws noise[k:]; returns the next unused index.
+    """CombatEnv.reset's unit table, the stat table (which holds the start state) plus the jitter
+    from the draws noise[k:]; returns the next unused index.
     The enemies' goal (the centre of the allies' start) is left to the caller, who computes it with
     numpy's mean as CombatEnv does (numpy sums pairwise, a plain loop would not round the same)."""
     units[:] = stats
     n, n_allies = units.shape[0], c.n_allies
     k = _jitter(units, 0, n_allies, c, noise, k)
-    k = _jitter(units, n_allies, n - n_allies, c, noise, k)
-    for u in range(n):
-        units[u, K.HP] = units[u, K.HP_MAX]
-        units[u, K.SHIELD] = units[u, K.SHIELD_MAX]
-        units[u, K.ENERGY] = K.ENERGY_MAX if units[u, K.HEALER] > 0 else 0.0
-        units[u, K.ALIVE] = 1.0
-        units[u, K.TARGET] = -1.0
-        units[u, K.SHOT_AT] = -1.0
-        units[u, K.ORDER] = K.STOP if u < n_allies else K.ATTACK_MOVE
-    return k
+    return _jitter(units, n_allies, n - n_allies, c, noise, k)
 
 
 @njit(cache=True)

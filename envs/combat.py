@@ -278,7 +278,7 @@ class CombatEnv(ParallelEnv):
         self._action_space = spaces.Discrete(self.n_actions)
 
         self._stats = self._stat_table(allies + enemies, map_types)
-        self._set_start_positions()
+        self._set_start_state()
         self._units = np.zeros((self.n_allies + self.n_enemies, K.N_COLUMNS))
         self._last_actions = np.zeros((self.n_allies, self.n_actions), np.float32)
         self._masks = np.zeros((self.n_allies, self.n_actions), np.int8)
@@ -317,15 +317,7 @@ class CombatEnv(ParallelEnv):
         for army in (units[: self.n_allies], units[self.n_allies :]):
             army[:, K.Y] += self._rng.uniform(-ARMY_JITTER, ARMY_JITTER)
             army[:, K.X:K.Y + 1] += self._rng.uniform(-UNIT_JITTER, UNIT_JITTER, (len(army), 2))
-        units[:, K.HP] = units[:, K.HP_MAX]
-        units[:, K.SHIELD] = units[:, K.SHIELD_MAX]
-        units[:, K.ENERGY] = np.where(units[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
-        units[:, K.ALIVE] = 1.0
-        units[:, K.TARGET] = -1.0
-        units[:, K.SHOT_AT] = -1.0
-        units[:, K.ORDER] = K.STOP
         enemies = units[self.n_allies:]
-        enemies[:, K.ORDER] = K.ATTACK_MOVE
         enemies[:, K.GOAL_X] = units[: self.n_allies, K.X].mean()
         enemies[:, K.GOAL_Y] = units[: self.n_allies, K.Y].mean()
         self._last_actions[:] = 0.0
@@ -503,13 +495,22 @@ class CombatEnv(ParallelEnv):
                 acts[i] = 0 if masks[i, 0] else _STOP
         return -1
 
-    def _set_start_positions(self) -> None:
-        """The start positions before jitter live in the stat table's X, Y columns, so that a
-        reset copies them with the stats (the vectorised env reads them from there too)."""
+    def _set_start_state(self) -> None:
+        """A battle's start lives in the stat table, so that a reset is a copy of it plus the jitter
+        (the vectorised env resets from the same table): the positions before jitter, full hp,
+        shields and energy, no target, and the enemies' attack-move order."""
         n, stats = self.n_allies, self._stats
         ally_x = 0.5 * (ARENA_SIZE - START_GAP)
         stats[:n, K.X:K.Y + 1] = square_block(stats[:n, K.RADIUS], ally_x, 0.5 * ARENA_SIZE, 1.0)
         stats[n:, K.X:K.Y + 1] = square_block(stats[n:, K.RADIUS], ally_x + START_GAP, 0.5 * ARENA_SIZE, -1.0)
+        stats[:, K.HP] = stats[:, K.HP_MAX]
+        stats[:, K.SHIELD] = stats[:, K.SHIELD_MAX]
+        stats[:, K.ENERGY] = np.where(stats[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
+        stats[:, K.ALIVE] = 1.0
+        stats[:, K.TARGET] = -1.0
+        stats[:, K.SHOT_AT] = -1.0
+        stats[:n, K.ORDER] = K.STOP
+        stats[n:, K.ORDER] = K.ATTACK_MOVE
 
     def _stat_table(self, names: list[str], map_types: list[str]) -> np.ndarray:
         table = np.zeros((len(names), K.N_COLUMNS))
@@ -555,8 +556,8 @@ class CombatEnv(ParallelEnv):
             if table.shape[1] < K.N_COLUMNS:
                 pad = np.full((table.shape[0], K.N_COLUMNS - table.shape[1]), -1.0)
                 setattr(self, name, np.concatenate([table, pad], axis=1))
-        if not self._stats[:, K.X].any():  # pickled before the start positions joined the table
-            self._set_start_positions()
+        if not self._stats[:, K.ALIVE].any():  # pickled before the start state joined the table
+            self._set_start_state()
 
 
 # --- drawing (Pillow, which imageio depends on) --------------------------------------------------
