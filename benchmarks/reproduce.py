@@ -112,6 +112,8 @@ class Grid:
     flags: list[str] = field(default_factory=list)  # for every run of the grid
     evals_per_run: int = EVALS_PER_RUN
     eval_episodes: int | None = None  # None: EVAL_EPISODES
+    reps: int = 20_000  # bootstrap resamples of the CIs
+    policy_episodes: int = 5  # episodes for the policy figures' distances
 
 
 GRIDS = {
@@ -124,7 +126,7 @@ GRIDS = {
                    {"halfcheetah2x3": 300_000}),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
-                  evals_per_run=3, eval_episodes=1),
+                  evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1),
 }
 
 
@@ -298,11 +300,11 @@ def main() -> None:
     parser.add_argument("--submitit-cluster", default="slurm", choices=["slurm", "local", "debug"],
                         help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
     parser.add_argument("--poll", type=float, default=10.0, help="seconds between checks of running cells")
-    parser.add_argument("--reps", type=int, default=20_000, help="bootstrap resamples of the CIs")
+    parser.add_argument("--reps", type=int, help="bootstrap resamples of the CIs (default: the grid's, 20000; smoke 2000)")
     parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
     parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
     parser.add_argument("--no-policy-figures", action="store_true", help="skip the figures of one trained checkpoint")
-    parser.add_argument("--policy-episodes", type=int, default=5, help="episodes for the policy figures' distances")
+    parser.add_argument("--policy-episodes", type=int, help="episodes for the policy figures' distances (default: 5, smoke 1)")
     parser.add_argument("--run-cell", help=argparse.SUPPRESS)  # one cell, in a Slurm job
     opts = parser.parse_args()
     if opts.run_cell:
@@ -340,7 +342,8 @@ def main() -> None:
         failed = schedule(cells, launcher, opts.poll)
     import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
 
-    report.report(cells, out, opts.reps, ABLATIONS, 0 if opts.no_policy_figures else opts.policy_episodes)
+    report.report(cells, out, opts.reps or g.reps, ABLATIONS,
+                  0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes)
     if failed:
         sys.exit(f"error: {len(failed)} cells failed: " + ", ".join(c.path.name for c in failed))
 
