@@ -10,6 +10,7 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     aggregate_scores.png  per env: IQM and mean of the score with 95% CIs
     params_vs_agents.png  trainable actor parameters against the number of agents (paper Fig. 3)
     training_sps.png      median training env steps per second of each method
+    inference_ms.png      actor inference per env step (8 envs): PS, NPS, PS+LoRA with adapters, merged
     ablation_*.png        score against rank / switch point / adapted layers, where the grid has them
     policy_<env>.png      one PS+LoRA actor: Wasserstein distances between agents, sparsity, layer norms
 
@@ -307,6 +308,50 @@ def plot_sps(runs: list[Run], path: Path) -> Path:
     return _save(fig, path)
 
 
+INFERENCE_ACTORS = ("PS", "NPS", "PS+LoRA (adapters)", "PS+LoRA (merged)")
+
+
+def inference_times(env: str, rounds: int = 3) -> dict[str, float]:
+    """ms per actor call on one env step of 8 envs without autograd, fresh actors (rank 8), the
+    median over `rounds` that time the actors one after another (benchmarks/train_speed.py's timer)."""
+    import torch
+    from train_speed import inference_ms  # benchmarks/train_speed.py
+
+    from sb3_lorasa.common import EnvSpec, make_array_env
+    from sb3_lorasa.lora import add_lora, merge_lora
+    from sb3_lorasa.networks import RecurrentActor
+
+    spec = EnvSpec.of(make_array_env(env))
+    torch.manual_seed(0)
+
+    def actor(sharing: str = "ps") -> RecurrentActor:
+        return RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, sharing=sharing)
+
+    actors = dict(zip(INFERENCE_ACTORS, (actor(), actor("nps"), add_lora(actor(), 8), merge_lora(add_lora(actor(), 8))),
+                      strict=True))
+    times = [{name: inference_ms(a, 8, 5) for name, a in actors.items()} for _ in range(rounds)]
+    return {name: float(np.median([t[name] for t in times])) for name in actors}
+
+
+def plot_inference(env_names: list[str], path: Path) -> tuple[Path, str]:
+    """Actor inference time per env step of each method, as a figure and a markdown table."""
+    times = {env: inference_times(env) for env in env_names}
+    table = "| env | " + " | ".join(f"{name} (ms)" for name in INFERENCE_ACTORS) + " | merged / PS |\n"
+    table += "|---|" + "---:|" * (len(INFERENCE_ACTORS) + 1) + "\n"
+    for env, t in times.items():
+        table += f"| {env} | " + " | ".join(f"{t[n]:.3f}" for n in INFERENCE_ACTORS)
+        table += f" | {t['PS+LoRA (merged)'] / t['PS']:.2f}x |\n"
+    plt = _pyplot()
+    fig, (ax,) = _panels(plt, 1, max(5.0, 1.5 * len(env_names)), 3.6)
+    width = 0.8 / len(INFERENCE_ACTORS)
+    for i, name in enumerate(INFERENCE_ACTORS):
+        ax.bar(np.arange(len(env_names)) + i * width, [times[e][name] for e in env_names], width, label=name)
+    ax.set_xticks(np.arange(len(env_names)) + 0.4 - width / 2, env_names)
+    ax.set(ylabel="ms per actor call (8 envs, one thread)", title="inference time per env step")
+    ax.legend(fontsize=8)
+    return _save(fig, path), table.rstrip("\n")
+
+
 ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers")
 
 
@@ -381,6 +426,10 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
                *(plot_ablation(agg, list(methods), list(methods.values()), label, out / f"ablation_{name}.png",
                                log_x=name == "ranks")
                  for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True))]
+    inference_png, inference_table = plot_inference(sorted({run.env for run in runs}), out / "inference_ms.png")
+    (out / "inference.md").write_text(inference_table + "\n")
+    print(f"\n{inference_table}")
+    written += [inference_png, out / "inference.md"]
     if policy_episodes:
         for env in sorted({c.env for c in cells}):
             lora = sorted((c for c in cells if c.env == env and c.method == "ps+lora" and c.final()),

@@ -300,11 +300,11 @@ def main() -> None:
     parser.add_argument("--submitit-cluster", default="slurm", choices=["slurm", "local", "debug"],
                         help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
     parser.add_argument("--poll", type=float, default=10.0, help="seconds between checks of running cells")
-    parser.add_argument("--reps", type=int, help="bootstrap resamples of the CIs (default: the grid's, 20000; smoke 2000)")
+    parser.add_argument("--reps", type=int, help="bootstrap resamples of the CIs (default 20000; smoke 2000)")
     parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
     parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
     parser.add_argument("--no-policy-figures", action="store_true", help="skip the figures of one trained checkpoint")
-    parser.add_argument("--policy-episodes", type=int, help="episodes for the policy figures' distances (default: 5, smoke 1)")
+    parser.add_argument("--policy-episodes", type=int, help="episodes for the policy figures (default 5; smoke 1)")
     parser.add_argument("--run-cell", help=argparse.SUPPRESS)  # one cell, in a Slurm job
     opts = parser.parse_args()
     if opts.run_cell:

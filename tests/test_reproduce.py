@@ -40,13 +40,15 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(tmp_path):
     lora_curve = merged["combat"]["3m"]["mappo_ps+lora"]["seed_1"]
     assert lora["switch_step"] == lora_curve["step_0"]["step_count"]  # the paired curve starts at the switch
     assert lora_curve["step_0"] in base.values()  # ... with the base run's eval of the policy it starts from
-    for name in ("learning_curves", "aggregate_scores", "params_vs_agents", "training_sps", "policy_3m"):
+    figures = ("learning_curves", "aggregate_scores", "params_vs_agents", "training_sps", "inference_ms", "policy_3m")
+    for name in figures:
         assert (out / f"{name}.png").stat().st_size > 1000, name
     claims = (out / "claims.md").read_text()
     assert "| PS+LoRA beats PS | mappo / 3m | P(ps+lora > ps) = " in claims
     assert all(row.rstrip(" |").rsplit("| ", 1)[1] in ("reproduced", "not reproduced", "inconclusive")
                for row in claims.splitlines()[2:])
     assert "IQM score [95% CI]" in (out / "aggregate.md").read_text()
+    assert "| 3m | " in (out / "inference.md").read_text()
 
     logs = {p: p.stat().st_mtime for p in runs.glob("*.log")}
     (out / "claims.md").unlink()
