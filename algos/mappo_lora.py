@@ -239,7 +239,11 @@ MAMUJOCO_DEFAULTS = dict(
 # 0.77 with 1, 1.00 / 1.00 and 0.90 / 0.85 with 4. Learning is the same within the noise, and 4
 # minibatches take about 1.6x the time per env step on 3m. On the old start layout (columns 1.5
 # apart) 4 minibatches had mattered: 3m reached 0.97 at 100k with 4 and stayed at 0.5-0.7 through
-# 1.1M steps with 1.
+# 1.1M steps with 1. More envs: 32 envs with 4 minibatches (3200 env steps per update, as in MAPPO's
+# SMAC setting, and the same 800 samples per Adam step) train 3m 1.5x faster (6166 / 6047 against
+# 3547 / 4414 SPS, 2 alternating rounds at load 3) and end 3m at 1.00 / 1.00, but learn 2s3z later
+# per env step: 0.25 / 0.66 at 200k and 1.0 from 350-400k, against 1.00 / 0.91 and 1.0 from 200-250k
+# with 8 envs (32 envs with 1 minibatch: 3m 0.50 / 0.97 at 500k). So --num-envs stays 8.
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,
