@@ -264,9 +264,11 @@ def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
 
 
 def plan(cells: list[GridCell], workers: int) -> str:
-    """The cells and an estimated wall time from `SPS` (training, evals, process start-ups)."""
+    """The cells and an estimated wall time from `SPS` (training, evals, process start-ups) of those
+    not finished yet."""
     seconds = 0.0
-    for cell in cells:
+    todo = [cell for cell in cells if cell.final() is None]
+    for cell in todo:
         steps = cell.budget - (cell.switch if cell.base is not None and cell.switch != "auto" else 0)
         if cell.base is not None and cell.switch == "auto":
             steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
@@ -276,7 +278,8 @@ def plan(cells: list[GridCell], workers: int) -> str:
         legs = 1 + len(cell.keeps) + (cell.budget // (2 * cell.eval_interval) if "auto" in cell.keeps else 0)
         seconds += steps * cost / SPS.get(cell.env, 1000) + eval_steps / 3000 + legs * START_S
     hours = seconds / 3600
-    return f"{len(cells)} cells, about {hours:.1f} worker-hours: {hours / workers:.1f} h on {workers} workers"
+    return (f"{len(cells)} cells, {len(cells) - len(todo)} finished; the rest about {hours:.1f} worker-hours: "
+            f"{hours / workers:.1f} h on {workers} workers")
 
 
 def main() -> None:

@@ -125,3 +125,13 @@ def test_verdicts_follow_the_probability_of_improvement():
     clear = report.improvement(np.array([5.0, 6, 7, 8, 9]), np.array([0.0, 1, 2, 3, 4]), 500)
     assert clear[0] == 1.0 and clear[1] == 1.0
     assert report.score([0, 0, 1, 2, 3, 4]) == 2.5  # the mean of the last 4 evals
+
+
+def test_plan_counts_only_the_cells_still_to_run(tmp_path):
+    g = reproduce.Grid(["3m"], ["ps"], [1, 2], {"3m": 2000})
+    cells = reproduce.grid_cells(tmp_path, g)
+    assert reproduce.plan(cells, 2).startswith("2 cells, 0 finished")
+    fake_run(cells[0].path, [1000, 2000], [0.5, 0.75])
+    assert reproduce.plan(cells, 2).startswith("2 cells, 1 finished")
+    fake_run(cells[1].path, [1000, 2000], [0.5, 0.75])
+    assert reproduce.plan(cells, 2) == "2 cells, 2 finished; the rest about 0.0 worker-hours: 0.0 h on 2 workers"
