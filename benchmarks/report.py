@@ -322,6 +322,7 @@ def inference_times(env: str, rounds: int = 3) -> dict[str, float]:
     from sb3_lorasa.networks import RecurrentActor
 
     spec = EnvSpec.of(make_array_env(env))
+    torch.set_num_threads(1)  # as the training scripts run; two threads beside busy workers crawl
     torch.manual_seed(0)
 
     def actor(sharing: str = "ps") -> RecurrentActor:
@@ -386,6 +387,9 @@ def plot_policy(checkpoint: Path, env: str, path: Path, episodes: int = 3) -> Pa
     """Wasserstein distances between agents, sparsity of shared weights and deltas, per-layer norms."""
     from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
 
+    import torch
+
+    torch.set_num_threads(1)
     plt = _pyplot()
     actor, _ = load_actor(checkpoint)
     fig, (ax_w, ax_s, ax_n) = _panels(plt, 3)
