@@ -117,7 +117,7 @@ class Grid:
 
 
 GRIDS = {
-    "main": Grid(["2s3z", "3s5z", "walker3x2", "halfcheetah2x3"], ["ps", "ps+lora", "nps"], [1, 2, 3, 4, 5],
+    "main": Grid(["2s3z", "3s5z", "halfcheetah2x3", "walker3x2"], ["ps", "ps+lora", "nps"], [1, 2, 3, 4, 5],
                  {"2s3z": 200_000, "3s5z": 300_000, "walker3x2": 300_000, "halfcheetah2x3": 300_000}),
     "ranks": Grid(["2s3z"], ["ps", *RANKS.values()], [1, 2, 3], {"2s3z": 200_000}),
     "switch": Grid(["walker3x2", "2s3z"], ["ps", *SWITCHES.values()], [1, 2, 3],
@@ -195,6 +195,7 @@ def run_cell(cell: GridCell) -> bool:
 class LocalLauncher:
     def __init__(self, workers: int) -> None:
         self.pool = ThreadPoolExecutor(workers)
+        self.slots = workers  # cells it runs at once; `schedule` hands it no more than that
 
     def submit(self, cells: list[GridCell]) -> list:
         return [self.pool.submit(run_cell, cell) for cell in cells]
@@ -202,6 +203,8 @@ class LocalLauncher:
 
 class SubmititLauncher:
     """Cells as Slurm job arrays through submitit; each job runs `reproduce.py --run-cell SPEC`."""
+
+    slots = sys.maxsize  # the cluster queues every cell
 
     def __init__(self, folder: Path, cluster: str, partition: str | None, minutes: int, cpus: int) -> None:
         import submitit
@@ -229,7 +232,10 @@ def succeeded(job) -> bool:
 
 def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
     """Run every unfinished cell, each once it can start (a paired LoRA cell once its base run has kept
-    its switch checkpoint), with a progress bar over the grid. Returns the cells that failed."""
+    its switch checkpoint), with a progress bar over the grid. Returns the cells that failed.
+
+    A local launcher gets a cell only when a worker is free, and ready LoRA cells go first, then the
+    rest in grid order, so that an interrupted grid leaves complete pairs, env by env."""
     from tqdm import tqdm
 
     todo = [cell for cell in cells if cell.final() is None]
@@ -241,6 +247,7 @@ def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
     failed: list[GridCell] = []
     while todo or running:
         ready = [cell for cell in todo if cell.base is None or cell.start() is not None]
+        ready = sorted(ready, key=lambda cell: cell.base is None)[: max(launcher.slots - len(running), 0)]
         if ready:
             running.update({c.path: (c, job) for c, job in zip(ready, launcher.submit(ready), strict=True)})
             todo = [cell for cell in todo if cell not in ready]
@@ -252,8 +259,8 @@ def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
                     failed.append(cell)
                     tqdm.write(f"FAILED {cell.path.name} (log: {cell.runs_dir / cell.path.name}.log)")
         waiting = {cell.path for cell in todo} | set(running)
-        for cell in [c for c in todo if c.base not in waiting and c.start() is None]:  # its base is done or failed
-            todo.remove(cell)
+        for cell in [c for c in todo if c.base is not None and c.base not in waiting and c.start() is None]:
+            todo.remove(cell)  # its base run is done or failed without the checkpoint it needs
             failed.append(cell)
             bar.update(1)
             tqdm.write(f"FAILED {cell.path.name}: its base run kept no switch checkpoint")
