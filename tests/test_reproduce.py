@@ -135,3 +135,29 @@ def test_plan_counts_only_the_cells_still_to_run(tmp_path):
     assert reproduce.plan(cells, 2).startswith("2 cells, 1 finished")
     fake_run(cells[1].path, [1000, 2000], [0.5, 0.75])
     assert reproduce.plan(cells, 2) == "2 cells, 2 finished; the rest about 0.0 worker-hours: 0.0 h on 2 workers"
+
+
+def test_local_schedule_hands_out_cells_as_workers_free_up_lora_cells_first(tmp_path):
+    cells = reproduce.grid_cells(tmp_path, reproduce.Grid(["3m"], ["ps", "ps+lora", "nps"], [1], {"3m": 2000}))
+    started = []
+
+    class Finished:
+        def done(self):
+            return True
+
+        def result(self):
+            return True
+
+    class OneWorker:  # runs a cell at once, as if it had trained: a base also keeps its switch checkpoint
+        slots = 1
+
+        def submit(self, batch):
+            assert len(batch) == 1
+            started.append(batch[0].method)
+            for target in batch[0].keeps:
+                (batch[0].path / f"switch_{target}").mkdir(parents=True)
+            fake_run(batch[0].path, [1000, 2000], [0.5, 0.75])
+            return [Finished()]
+
+    assert reproduce.schedule(cells, OneWorker(), poll=0) == []
+    assert started == ["ps", "ps+lora", "nps"]  # the LoRA cell, ready once PS kept its switch, before NPS
