@@ -309,7 +309,7 @@ def main() -> None:
     parser.add_argument("--cpus", type=int, default=1, help="slurm: cpus per cell")
     parser.add_argument("--submitit-cluster", default="slurm", choices=["slurm", "local", "debug"],
                         help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
-    parser.add_argument("--poll", type=float, default=10.0, help="seconds between checks of running cells")
+    parser.add_argument("--poll", type=float, help="seconds between checks of cells (default: 1 local, 10 slurm)")
     parser.add_argument("--reps", type=int, help="bootstrap resamples of the CIs (default 20000; smoke 2000)")
     parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
     parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
@@ -349,7 +349,8 @@ def main() -> None:
         else:
             launcher = SubmititLauncher(runs_dir / "submitit", opts.submitit_cluster, opts.partition, opts.time,
                                         opts.cpus)
-        failed = schedule(cells, launcher, opts.poll)
+        # A local worker gets its next cell at the next check, so local checks are frequent.
+        failed = schedule(cells, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
     import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
 
     report.report(cells, out, opts.reps or g.reps, ABLATIONS,
