@@ -289,23 +289,30 @@ def plot_params(path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_sps(runs: list[Run], path: Path) -> Path:
+def _bars(path: Path, groups: list[str], series: dict[str, list[float]], ylabel: str, title: str,
+          width_in: float) -> Path:
+    """One panel of grouped bars: a group per name of `groups`, a bar per series in each."""
     plt = _pyplot()
+    fig, (ax,) = _panels(plt, 1, width_in, 3.6)
+    width = 0.8 / max(len(series), 1)
+    for i, (name, values) in enumerate(series.items()):
+        ax.bar(np.arange(len(groups)) + i * width, values, width, label=name)
+    ax.set_xticks(np.arange(len(groups)) + 0.4 - width / 2, groups)
+    ax.set(ylabel=ylabel, title=title)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_sps(runs: list[Run], path: Path) -> Path:
     sps: dict = defaultdict(list)
     for run in runs:
         if run.meta.get("median_sps"):
             sps[run.env, run.method].append(run.meta["median_sps"])
     env_names = sorted({e for e, _ in sps})
     methods = sorted({m for _, m in sps})
-    fig, (ax,) = _panels(plt, 1, max(5.0, 1.2 * len(env_names) * len(methods) / 2), 3.6)
-    width = 0.8 / max(len(methods), 1)
-    for i, method in enumerate(methods):
-        ax.bar(np.arange(len(env_names)) + i * width, [np.mean(sps.get((e, method), [0])) for e in env_names],
-               width, label=method)
-    ax.set_xticks(np.arange(len(env_names)) + 0.4 - width / 2, env_names)
-    ax.set(ylabel="training env steps / s (median, one thread)", title="training speed per method")
-    ax.legend(fontsize=8)
-    return _save(fig, path)
+    series = {m: [np.mean(sps.get((e, m), [0])) for e in env_names] for m in methods}
+    return _bars(path, env_names, series, "training env steps / s (median, one thread)", "training speed per method",
+                 max(5.0, 1.2 * len(env_names) * len(methods) / 2))
 
 
 INFERENCE_ACTORS = ("PS", "NPS", "PS+LoRA (adapters)", "PS+LoRA (merged)")
@@ -342,15 +349,10 @@ def plot_inference(env_names: list[str], path: Path) -> tuple[Path, str]:
     for env, t in times.items():
         table += f"| {env} | " + " | ".join(f"{t[n]:.3f}" for n in INFERENCE_ACTORS)
         table += f" | {t['PS+LoRA (merged)'] / t['PS']:.2f}x |\n"
-    plt = _pyplot()
-    fig, (ax,) = _panels(plt, 1, max(5.0, 1.5 * len(env_names)), 3.6)
-    width = 0.8 / len(INFERENCE_ACTORS)
-    for i, name in enumerate(INFERENCE_ACTORS):
-        ax.bar(np.arange(len(env_names)) + i * width, [times[e][name] for e in env_names], width, label=name)
-    ax.set_xticks(np.arange(len(env_names)) + 0.4 - width / 2, env_names)
-    ax.set(ylabel="ms per actor call (8 envs, one thread)", title="inference time per env step")
-    ax.legend(fontsize=8)
-    return _save(fig, path), table.rstrip("\n")
+    series = {name: [times[e][name] for e in env_names] for name in INFERENCE_ACTORS}
+    figure = _bars(path, env_names, series, "ms per actor call (8 envs, one thread)", "inference time per env step",
+                   max(5.0, 1.5 * len(env_names)))
+    return figure, table.rstrip("\n")
 
 
 ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers")
@@ -385,9 +387,9 @@ def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path,
 
 def plot_policy(checkpoint: Path, env: str, path: Path, episodes: int = 3) -> Path:
     """Wasserstein distances between agents, sparsity of shared weights and deltas, per-layer norms."""
-    from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
-
     import torch
+
+    from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
 
     torch.set_num_threads(1)
     plt = _pyplot()
