@@ -341,9 +341,9 @@ def inference_times(env: str, rounds: int = 3) -> dict[str, float]:
     return {name: float(np.median([t[name] for t in times])) for name in actors}
 
 
-def plot_inference(env_names: list[str], path: Path) -> tuple[Path, str]:
+def plot_inference(env_names: list[str], path: Path, rounds: int = 3) -> tuple[Path, str]:
     """Actor inference time per env step of each method, as a figure and a markdown table."""
-    times = {env: inference_times(env) for env in env_names}
+    times = {env: inference_times(env, rounds) for env in env_names}
     table = "| env | " + " | ".join(f"{name} (ms)" for name in INFERENCE_ACTORS) + " | merged / PS |\n"
     table += "|---|" + "---:|" * (len(INFERENCE_ACTORS) + 1) + "\n"
     for env, t in times.items():
@@ -413,9 +413,10 @@ def plot_policy(checkpoint: Path, env: str, path: Path, episodes: int = 3) -> Pa
     return _save(fig, path)
 
 
-def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episodes: int = 5) -> None:
+def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episodes: int = 5,
+           inference_rounds: int = 3) -> None:
     """Aggregate the finished cells of a grid into `out` and print the tables (`ablations`: see `claims`);
-    `policy_episodes` 0 skips the policy figures."""
+    `policy_episodes` 0 skips the policy figures; `inference_rounds` rounds time each actor."""
     runs, merged = load(cells)
     if not runs:
         print("no finished cells yet")
@@ -432,7 +433,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
                *(plot_ablation(agg, list(methods), list(methods.values()), label, out / f"ablation_{name}.png",
                                log_x=name == "ranks")
                  for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True))]
-    inference_png, inference_table = plot_inference(sorted({run.env for run in runs}), out / "inference_ms.png")
+    inference_png, inference_table = plot_inference(sorted({run.env for run in runs}), out / "inference_ms.png",
+                                                      inference_rounds)
     (out / "inference.md").write_text(inference_table + "\n")
     print(f"\n{inference_table}")
     written += [inference_png, out / "inference.md"]

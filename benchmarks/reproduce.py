@@ -54,7 +54,8 @@ that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins 
 300k), 3s5z 300k (more units, and its switch grid will say more), halfcheetah2x3 300k (the slow test
 reaches a return of about 1900 there), walker3x2 300k (the slowest env per step; PS reaches about
 500 at 500k, so Walker is the least converged of the four and its verdicts the weakest). That is
-about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h on 2 workers. The
+about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h on 2 workers (`--plan`
+says 2.2 h; the grid took 2 h 9 min). The
 ablations run 3 seeds on one env each: ranks on 2s3z, layers on halfcheetah2x3, the switch on
 walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
 throughput issue's speedups and raise the budgets to fill the same time.
@@ -114,6 +115,7 @@ class Grid:
     eval_episodes: int | None = None  # None: EVAL_EPISODES
     reps: int = 20_000  # bootstrap resamples of the CIs
     policy_episodes: int = 5  # episodes for the policy figures' distances
+    inference_rounds: int = 3  # rounds that time each actor for the inference figure
 
 
 GRIDS = {
@@ -126,7 +128,7 @@ GRIDS = {
                    {"halfcheetah2x3": 300_000}),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
-                  evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1),
+                  evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1, inference_rounds=1),
 }
 
 
@@ -280,6 +282,8 @@ def plan(cells: list[GridCell], workers: int) -> str:
         if cell.base is not None and cell.switch == "auto":
             steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
         cost = 1.05 if "nps" in cell.method else 1.0
+        if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo (README)
+            cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0
         episodes = int(cell.extra[cell.extra.index("--eval-episodes") + 1])
         eval_steps = steps / cell.eval_interval * episodes * (1000 if envs.is_mamujoco(cell.env) else 100)
         legs = 1 + len(cell.keeps) + (cell.budget // (2 * cell.eval_interval) if "auto" in cell.keeps else 0)
@@ -354,7 +358,7 @@ def main() -> None:
     import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
 
     report.report(cells, out, opts.reps or g.reps, ABLATIONS,
-                  0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes)
+                  0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes, g.inference_rounds)
     if failed:
         sys.exit(f"error: {len(failed)} cells failed: " + ", ".join(c.path.name for c in failed))
 

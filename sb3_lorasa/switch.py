@@ -21,9 +21,14 @@ curve, before it goes flat. On a logistic learning curve, a slope at half its pe
 the curve stands at 85% of its final level; the fitted slope lags by about (window - 1) / 2 evals.
 
 The defaults (share 0.8, slope fraction 0.5, window 4, between 10% and 70% of the budget) are a
-first guess checked on synthetic curves (tests/test_switch.py), not a measurement. `auto` becomes
-the scripts' default only if the switch grid of `benchmarks/reproduce.py` shows it at least as good
-as the best fixed fraction.
+first guess checked on synthetic curves (tests/test_switch.py), not tuned. `auto` is not the
+scripts' default. The switch grid of `benchmarks/reproduce.py` (MAPPO, 3 seeds, IQM of the score)
+measured, at switches of 10 / 30 / 50 / 70% and auto: 2s3z at 200k 0.23 / 0.62 / 0.80 / 0.85 / 0.77,
+walker3x2 at 300k 419 / 579 / 501 / 404 / 581. No fixed fraction is best on both envs (70% on
+2s3z, 30% on walker3x2), and auto's IQM is within 9% of the best on each, where the steadiest fixed
+fraction (50%) is 14% below on walker3x2. But auto is below the best fixed fraction on 2s3z (P =
+0.44 [0.00, 1.00]), every interval is wide at 3 seeds, and neither grid ran at the scripts' default
+budgets (500k combat, 1M MaMuJoCo), where a default has to be measured.
 
 The rule is a function of the evals alone, so a run that switches online and a runner that stops a
 PS run eval by eval and asks `first_switch` switch at the same step.
