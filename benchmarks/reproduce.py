@@ -51,13 +51,12 @@ PS training SPS on one thread (8 envs, machine at load 4-5, so unloaded it is ab
 Per env, 5 seeds cost PS B + PS+LoRA 0.7 B (from the 30% switch) + NPS B (at about 1.05x the cost),
 about 13.75 B env steps, plus the evals (20 per run) and about 5 s of start-up per process. Budgets
 that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins at 200k and 1.0 at
-300k), 3s5z 300k (more units, and its switch grid will say more), halfcheetah2x3 300k (the slow test
-reaches a return of about 1900 there), walker3x2 300k (the slowest env per step; PS reaches about
-500 at 500k, so Walker is the least converged of the four and its verdicts the weakest). That is
-about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h on 2 workers (`--plan`
-says 2.2 h; the grid took 2 h 9 min). The
-ablations run 3 seeds on one env each: ranks on 2s3z, layers on halfcheetah2x3, the switch on
-walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
+300k), 3s5z 300k (more units; PS is still climbing there, about 0.6 wins at 300k), halfcheetah2x3
+300k (the slow test reaches a return of about 1900 there), walker3x2 300k (the slowest env per
+step; PS reaches about 500 at 500k, so Walker is the least converged of the four and its verdicts
+the weakest). That is about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h
+on 2 workers (`--plan` says 2.2 h; the grid took 2 h 9 min). The ablations run 3 seeds on one env
+each: ranks on 2s3z, layers on halfcheetah2x3, the switch on walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
 throughput issue's speedups and raise the budgets to fill the same time.
 """
 
