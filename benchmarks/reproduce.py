@@ -56,8 +56,9 @@ that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins 
 step; PS reaches about 500 at 500k, so Walker is the least converged of the four and its verdicts
 the weakest). That is about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h
 on 2 workers (`--plan` says 2.2 h; the grid took 2 h 9 min). The ablations run 3 seeds on one env
-each: ranks on 2s3z, layers on halfcheetah2x3, the switch on walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
-throughput issue's speedups and raise the budgets to fill the same time.
+each: ranks on 2s3z, layers on halfcheetah2x3, the switch on walker3x2 and 2s3z. `--plan` prints
+the estimate of any grid from `SPS`; rerun it with the throughput issue's speedups and raise the
+budgets to fill the same time.
 """
 
 from __future__ import annotations
