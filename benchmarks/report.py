@@ -82,6 +82,10 @@ def load(cells) -> tuple[list[Run], dict]:
 def _interval(score_dict: dict, func, reps: int) -> dict[str, tuple]:
     from rliable import library
 
+    # rliable's stratified bootstraps draw their resamples from numpy's global RNG, not from
+    # random_state. Without this seed, a CI bound moved by up to 12 between two runs on the same
+    # scores (5 seeds, 20000 reps).
+    np.random.seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # arch's RandomState notice
         point, ci = library.get_interval_estimates(score_dict, func, reps=reps,
