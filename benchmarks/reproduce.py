@@ -6,6 +6,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid ranks --workers 2       # about 25 min
     python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
+    python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
