@@ -128,13 +128,17 @@ def test_verdicts_follow_the_probability_of_improvement():
 
 
 def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
+    scores = np.array([357.0, 442.1, 292.8, 544.2, 352.5])  # one score per seed
     runs = [report.Run("mappo", "walker3x2", "ps", seed, np.arange(4), np.full(4, value), {})
-            for seed, value in enumerate([357.0, 442.1, 292.8, 544.2, 352.5])]
-    others = np.array([462.3, 403.1, 425.9, 567.0, 445.8])
+            for seed, value in enumerate(scores)]
+
+    def intervals():
+        return report.aggregate(runs, 2000), report.improvement(scores + 50.0, scores, 2000)
+
     np.random.seed(1)
-    first = report.aggregate(runs, 2000), report.improvement(others, np.array([r.score for r in runs]), 2000)
+    first = intervals()
     np.random.seed(2)
-    assert (report.aggregate(runs, 2000), report.improvement(others, np.array([r.score for r in runs]), 2000)) == first
+    assert intervals() == first
 
 
 def test_plan_counts_only_the_cells_still_to_run(tmp_path):
