@@ -114,7 +114,7 @@ from sb3_lorasa.common import (
     write_metadata,
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
-from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, full_rank_layers
 from sb3_lorasa.switch import switch_due, switch_metric
 
 ALGO = "a2po"
@@ -176,8 +176,15 @@ class Args:
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
-    lora_learning_rate: float = 3e-4
-    """Adam learning rate of the adapters in phase 2 (the paper's PS+LoRA runs use 3e-4)"""
+    lora_learning_rate: float | None = 3e-4
+    """Adam learning rate of the adapters in phase 2 (None: the PS learning rate, as the authors' code)"""
+    lora_init: Literal["peft", "authors"] = "peft"
+    """adapter init, both B A = 0: peft: A ~ U(+-1/sqrt(in)), B = 0 (loralib / PEFT); authors: A = 0,
+    B ~ U(+-1/sqrt(rank)) (the paper's code)"""
+    lora_full_rank: Literal["none", "std", "narrow"] = "none"
+    """where a full-rank, zero-initialised delta (scaling 1) replaces the rank-r product: none; std: the
+    std parameter only; narrow: every layer with rank >= min(in, out), as the authors' code (the std
+    and a MaMuJoCo mean head)"""
     switch_step: int | Literal["auto"] | None = None
     """env step at which PS pretraining stops and adapter fine-tuning starts (default: the paper's
     switch point as a fraction of its budget, times --total-timesteps, but at least 30%); auto:
@@ -277,6 +284,8 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         args = replace(args, switch_step=default_switch_step(args.env, args.total_timesteps))
     if args.lora_alpha is None:
         args = replace(args, lora_alpha=float(max(args.rank, 1)))
+    if args.lora_learning_rate is None:
+        args = replace(args, lora_learning_rate=args.learning_rate)
     if args.others_clip is None:
         args = replace(args, others_clip=args.clip_coef / 2)
     checks = [
@@ -556,7 +565,8 @@ def main(args: Args) -> Path:
         starts = torch.zeros(1, probe_obs.shape[0], device=device)
         with torch.no_grad():
             before = actor(probe_obs[None], probe_hidden, starts)
-            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers)
+            full_rank = full_rank_layers(actor, args.rank, args.lora_full_rank, args.lora_layers)
+            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank)
             after = actor(probe_obs[None], probe_hidden, starts)
         actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
         phase = 2
@@ -649,7 +659,13 @@ def main(args: Args) -> Path:
             "evals": evals,
             "rng": rng_state(),
             "order_rng": order_rng.bit_generator.state,
-            "lora": {"rank": args.rank, "alpha": args.lora_alpha, "layers": list(args.lora_layers)},
+            "lora": {
+                "rank": args.rank,
+                "alpha": args.lora_alpha,
+                "layers": list(args.lora_layers),
+                "init": args.lora_init,
+                "full_rank": args.lora_full_rank,
+            },
         }
         envs_now = None
         if (snapshot := env_snapshot(vec_env)) is not None:
@@ -743,6 +759,7 @@ def main(args: Args) -> Path:
             order = agent_order(args.agent_order, scores, iteration, order_rng)
             updated = np.zeros(N, bool)
             stats = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "correction")}
+            agent_entropy = {i: [] for i in range(N)}  # a collapse of one agent's exploration shows here
             actor_params = [p for p in actor.parameters() if p.requires_grad]
             for position, agent, starts_turn in update_schedule(order, args.update_epochs, args.loop_order):
                 if starts_turn:
@@ -824,6 +841,7 @@ def main(args: Args) -> Path:
                         stats["policy_loss"].append(float(policy_loss))
                         stats["value_loss"].append(float(value_loss))
                         stats["entropy"].append(float(entropy_mean))
+                        agent_entropy[agent].append(float(entropy_mean))
                         stats["approx_kl"].append(float(masked_mean((ratio - 1) - log_ratio, mask)))
                         stats["clipfrac"].append(
                             float(masked_mean(((ratio * mb_correction - 1).abs() > clip).float(), mask))
@@ -836,6 +854,10 @@ def main(args: Args) -> Path:
             alive_rows = buffer.alive.reshape(T, E * N) > 0  # dead agents are left out, as in the losses
             for key, history in stats.items():
                 logger.record(f"losses/{key}", float(np.mean(history)))
+            for i, history in agent_entropy.items():
+                logger.record(f"policy/entropy_agent{i}", float(np.mean(history)))
+            for key, value in actor.diagnostics().items():  # std per agent, adapter norms per layer
+                logger.record(key, value)
             logger.record(
                 "losses/explained_variance",
                 float(explained_variance(buffer.values[alive_rows], buffer.returns[alive_rows])),

@@ -96,6 +96,7 @@ from sb3_lorasa.common import (
     GracefulInterrupt,
     ValueNormalizer,
     action_distribution,
+    action_log_probs,
     check_compatible,
     env_snapshot,
     evaluate,
@@ -116,7 +117,7 @@ from sb3_lorasa.common import (
     write_metadata,
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
-from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, full_rank_layers
 from sb3_lorasa.switch import switch_due, switch_metric
 
 ALGO = "mappo"
@@ -147,6 +148,9 @@ class Args:
     """epochs per update (default: 5, Ant 8)"""
     clip_coef: float = 0.2
     """surrogate clipping coefficient"""
+    ratio: Literal["joint", "per-dim"] = "joint"
+    """continuous actions, both phases: one PPO ratio per agent over its joint action, or one ratio per
+    action dim, each clipped, the clipped terms summed (the authors' MuJoCo MAPPO) [8]"""
     ent_coef: float | None = None
     """entropy bonus (default: 0 MaMuJoCo, 0.01 combat)"""
     value_clip: float = 0.2
@@ -170,8 +174,15 @@ class Args:
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
-    lora_learning_rate: float = 3e-4
-    """Adam learning rate of the adapters in phase 2 (the paper's PS+LoRA runs use 3e-4)"""
+    lora_learning_rate: float | None = 3e-4
+    """Adam learning rate of the adapters in phase 2 (None: the PS learning rate, as the authors' code)"""
+    lora_init: Literal["peft", "authors"] = "peft"
+    """adapter init, both B A = 0: peft: A ~ U(+-1/sqrt(in)), B = 0 (loralib / PEFT); authors: A = 0,
+    B ~ U(+-1/sqrt(rank)) (the paper's code)"""
+    lora_full_rank: Literal["none", "std", "narrow"] = "none"
+    """where a full-rank, zero-initialised delta (scaling 1) replaces the rank-r product: none; std: the
+    std parameter only; narrow: every layer with rank >= min(in, out), as the authors' code (the std
+    and a MaMuJoCo mean head)"""
     switch_step: int | Literal["auto"] | None = None
     """env step at which PS pretraining stops and adapter fine-tuning starts (default: the paper's
     switch point as a fraction of its budget, times --total-timesteps, but at least 30%); auto:
@@ -287,6 +298,8 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         args = replace(args, switch_step=default_switch_step(args.env, args.total_timesteps))
     if args.lora_alpha is None:
         args = replace(args, lora_alpha=float(max(args.rank, 1)))
+    if args.lora_learning_rate is None:
+        args = replace(args, lora_learning_rate=args.learning_rate)
     checks = [
         (args.rank >= 0, f"--rank must be >= 0, got {args.rank}"),
         (0 < args.clip_coef < 1, f"--clip-coef must lie in (0, 1), got {args.clip_coef}"),
@@ -324,6 +337,7 @@ def resolve_args(args: Args, discrete: bool) -> Args:
             "--switch-step auto decides on the evals: it needs --eval-interval > 0",
         ),
         (args.pretrained is None or args.rank > 0, "--pretrained needs --rank > 0 (it starts the LoRA phase)"),
+        (args.ratio == "joint" or not discrete, "--ratio per-dim needs continuous actions"),
         (
             not set(args.lora_layers) - set(ACTOR_LAYERS),
             f"--lora-layers: unknown {sorted(set(args.lora_layers) - set(ACTOR_LAYERS))}; "
@@ -439,7 +453,8 @@ def main(args: Args) -> Path:
         starts = torch.zeros(1, probe_obs.shape[0], device=device)
         with torch.no_grad():
             before = actor(probe_obs[None], probe_hidden, starts)
-            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers)
+            full_rank = full_rank_layers(actor, args.rank, args.lora_full_rank, args.lora_layers)
+            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank)
             after = actor(probe_obs[None], probe_hidden, starts)
         actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
         phase = 2
@@ -530,7 +545,13 @@ def main(args: Args) -> Path:
             "iteration": iteration,
             "evals": evals,
             "rng": rng_state(),
-            "lora": {"rank": args.rank, "alpha": args.lora_alpha, "layers": list(args.lora_layers)},
+            "lora": {
+                "rank": args.rank,
+                "alpha": args.lora_alpha,
+                "layers": list(args.lora_layers),
+                "init": args.lora_init,
+                "full_rank": args.lora_full_rank,
+            },
         }
         envs_now = None
         if (snapshot := env_snapshot(vec_env)) is not None:
@@ -581,6 +602,9 @@ def main(args: Args) -> Path:
                     )
                     values_norm = critic(state)
                     values = value_norm.denormalize(values_norm)
+                    log_probs_dims = None
+                    if args.ratio == "per-dim":
+                        log_probs_dims = action_log_probs(out[0], log_std[0], None, actions, per_dim=True)
                 step_obs, rewards, dones, infos = vec_env.step(to_env_actions(actions, spec, actor.squash))
                 rewards = np.repeat(rewards[:, None], N, axis=1).astype(np.float32)
                 for e, info in enumerate(infos):
@@ -605,6 +629,7 @@ def main(args: Args) -> Path:
                     next_obs["alive"],
                     masks,
                     hidden,
+                    log_probs_dims,
                 )
                 next_obs, next_starts, hidden = step_obs, dones.astype(np.float32), new_hidden
                 global_step += E
@@ -623,6 +648,7 @@ def main(args: Args) -> Path:
             alive_adv = advantages[buffer.alive > 0]  # [6] normalise over alive agents only
             advantages = (advantages - alive_adv.mean()) / (alive_adv.std() + 1e-8)
             stats = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")}
+            agent_entropy = []  # (N,) per minibatch: a collapse of one agent's exploration shows here
             actor_params = [p for p in actor.parameters() if p.requires_grad]
             for _ in range(args.update_epochs):
                 for mb in buffer.recurrent_chunks(
@@ -635,9 +661,18 @@ def main(args: Args) -> Path:
                     log_ratio = new_log_probs - mb.old_log_probs
                     ratio = log_ratio.exp()
                     # [8] clipped surrogate, masked to alive agents [6]
-                    surrogate = torch.min(
-                        ratio * mb.advantages, ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef) * mb.advantages
-                    )
+                    if args.ratio == "per-dim":  # one clipped ratio per action dim, the terms summed
+                        dims_ratio = (
+                            action_log_probs(out, log_std, None, mb.actions, per_dim=True) - mb.old_log_probs_dims
+                        ).exp()
+                        adv = mb.advantages.unsqueeze(-1)
+                        surrogate = torch.min(
+                            dims_ratio * adv, dims_ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef) * adv
+                        ).sum(-1)
+                    else:
+                        surrogate = torch.min(
+                            ratio * mb.advantages, ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef) * mb.advantages
+                        )
                     policy_loss = -masked_mean(surrogate, mb.alive)
                     entropy_mean = masked_mean(entropy, mb.alive)
                     actor_loss = policy_loss - args.ent_coef * entropy_mean
@@ -673,6 +708,7 @@ def main(args: Args) -> Path:
                         stats["policy_loss"].append(float(policy_loss))
                         stats["value_loss"].append(float(value_loss))
                         stats["entropy"].append(float(entropy_mean))
+                        agent_entropy.append((entropy * mb.alive).sum((0, 1)) / mb.alive.sum((0, 1)).clamp(min=1.0))
                         stats["approx_kl"].append(float(masked_mean((ratio - 1) - log_ratio, mb.alive)))
                         stats["clipfrac"].append(
                             float(masked_mean(((ratio - 1).abs() > args.clip_coef).float(), mb.alive))
@@ -684,6 +720,10 @@ def main(args: Args) -> Path:
             alive_rows = buffer.alive.reshape(T, E * N) > 0  # dead agents are left out, as in the losses
             for key, history in stats.items():
                 logger.record(f"losses/{key}", float(np.mean(history)))
+            for i, value in enumerate(torch.stack(agent_entropy).mean(0).tolist()):
+                logger.record(f"policy/entropy_agent{i}", value)
+            for key, value in actor.diagnostics().items():  # std per agent, adapter norms per layer
+                logger.record(key, value)
             logger.record(
                 "losses/explained_variance",
                 float(explained_variance(buffer.values[alive_rows], buffer.returns[alive_rows])),

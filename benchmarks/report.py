@@ -11,7 +11,9 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     params_vs_agents.png  trainable actor parameters against the number of agents (paper Fig. 3)
     training_sps.png      median training env steps per second of each method
     inference_ms.png      actor inference per env step (8 envs): PS, NPS, PS+LoRA with adapters, merged
-    ablation_*.png        score against rank / switch point / adapted layers, where the grid has them
+    ablation_*.png        score against rank / switch point / adapted layers / phase-2 options, where the grid has them
+    phase2.md             the phase-2 ablation: per-seed scores, IQM, P(row > PS), final entropy (where run)
+    phase2_entropy.png    the policy entropy at each eval, PS against the phase-2 rows (where run)
     policy_<env>.png      one PS+LoRA actor: Wasserstein distances between agents, sparsity, layer norms
 
 The score of a run is the mean of its last 4 evals (`score`). CIs are percentile
@@ -206,6 +208,53 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
     return "\n".join(lines)
 
 
+def phase2_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str]) -> str:
+    """The phase-2 ablation: per env, PS continued and each phase-2 row (`{label: method}`) with its
+    per-seed scores, IQM [95% CI], P(row > PS) and the policy entropy at the last eval (mean over seeds)."""
+    by_key = scores(runs)
+    entropy: dict = defaultdict(list)
+    for run in runs:
+        if run.meta.get("entropy"):
+            entropy[run.algo, run.env, run.method].append(run.meta["entropy"][-1][1])
+    lines = ["| algo / env | phase 2 | seeds' scores | IQM score [95% CI] | P(row > PS) [95% CI] | final entropy |",
+             "|---|---|---|---|---|---:|"]
+    for key, by_method in sorted(by_key.items()):
+        present = [(label, m) for label, m in rows.items() if m in by_method]
+        if not present or "ps" not in by_method:
+            continue
+        digits = 2 if max(abs(agg[key][m]["iqm"][0]) for m in by_method) < 10 else 0
+        for label, method in [("PS continued", "ps"), *present]:
+            seeds = ", ".join(f"{v:.{digits}f}" for v in by_method[method])
+            p = "" if method == "ps" else fmt(improvement(by_method[method], by_method["ps"], reps))
+            ent = entropy.get((*key, method))
+            ent_text = f"{np.mean(ent):.2f}" if ent else ""
+            lines.append(f"| {key[0]} / {key[1]} | {label} | {seeds} | {fmt(agg[key][method]['iqm'], digits)} | "
+                         f"{p} | {ent_text} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None:
+    """The policy entropy (`losses/entropy`) at each eval, mean over seeds, per env: PS and phase-2 rows."""
+    keys = sorted({(r.algo, r.env) for r in runs if r.method in methods and r.meta.get("entropy")})
+    if not keys:
+        return None
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(keys))
+    for ax, key in zip(axes, keys, strict=True):
+        for method in ["ps", *methods]:
+            group = [np.array(r.meta["entropy"]) for r in runs if (r.algo, r.env) == key and r.method == method
+                     and r.meta.get("entropy")]
+            if group:
+                n = min(len(g) for g in group)
+                steps = group[0][-n:, 0]
+                ax.plot(steps, np.mean([g[-n:, 1] for g in group], 0), label=method,
+                        **({"color": "black", "lw": 2} if method == "ps" else {}))
+        ax.set(title=f"{key[1]} ({key[0]})", xlabel="env steps", ylabel="policy entropy (mean over seeds)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
 def aggregate_table(runs: list[Run], agg: dict) -> str:
     finals: dict = defaultdict(list)
     for run in runs:
@@ -359,7 +408,7 @@ def plot_inference(env_names: list[str], path: Path, rounds: int = 3) -> tuple[P
     return figure, table.rstrip("\n")
 
 
-ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers")
+ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers", "phase-2 parameterisation")
 
 
 def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path, log_x: bool = False) -> Path | None:
@@ -382,7 +431,8 @@ def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path,
             ax.axhspan(ps[1], ps[2], color="grey", alpha=0.15)
         if log_x:
             ax.set_xscale("log", base=2)
-        ax.set_xticks(pos, [str(x) for x, _ in have])
+        numeric = all(isinstance(x, (int, float)) for x, _ in have)
+        ax.set_xticks(pos, [str(x) for x, _ in have], **({} if numeric else {"rotation": 30, "ha": "right"}))
         ax.set(title=f"{key[1]} ({key[0]})", xlabel=label, ylabel="IQM score (95% CI)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -429,6 +479,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
     (out / "marl_eval.json").write_text(json.dumps(merged, indent=1))
     agg = aggregate(runs, reps)
     tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
+    if phase2 := phase2_table(runs, agg, reps, ablations["phase2"]):
+        tables["phase2.md"] = phase2
     for name, text in tables.items():
         (out / name).write_text(text + "\n")
         print(f"\n{text}")
@@ -436,7 +488,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
                plot_params(out / "params_vs_agents.png"), plot_sps(runs, out / "training_sps.png"),
                *(plot_ablation(agg, list(methods), list(methods.values()), label, out / f"ablation_{name}.png",
                                log_x=name == "ranks")
-                 for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True))]
+                 for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True)),
+               plot_entropy(runs, list(ablations["phase2"].values()), out / "phase2_entropy.png")]
     inference_png, inference_table = plot_inference(sorted({run.env for run in runs}), out / "inference_ms.png",
                                                       inference_rounds)
     (out / "inference.md").write_text(inference_table + "\n")

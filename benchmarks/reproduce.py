@@ -67,8 +67,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import shlex
+import shutil
 import statistics
+import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -89,13 +92,38 @@ LAYERS = {"all layers": "ps+lora", "head only": "ps+lora-head", "GRU only": "ps+
           "fc layers only": "ps+lora-fc"}  # the paper's placement ablation
 LAYER_FLAGS = {"ps+lora-head": ("head",), "ps+lora-gru": ("gru.input_proj", "gru.hidden_proj"),
                "ps+lora-fc": ("fc1", "fc2", "fc3", "fc6")}
+# The phase-2 ablation: today's phase 2 (before the authors' options existed), each of the authors'
+# choices alone, and all of them (`--ratio per-dim` only on MaMuJoCo, `--lora-learning-rate None`
+# only on combat maps, where the PS rate differs from 3e-4). Every row spells out all its options.
+PHASE2_TODAY = {"--rank": "8", "--lora-init": "peft", "--lora-full-rank": "none", "--lora-learning-rate": "3e-4",
+                "--ratio": "joint"}
+PHASE2_OPTIONS = {
+    "lora-today": {},
+    "lora-authors-init": {"--lora-init": "authors"},
+    "lora-full-std": {"--lora-full-rank": "std"},
+    "lora-full-narrow": {"--lora-full-rank": "narrow"},
+    "lora-ps-lr": {"--lora-learning-rate": "None"},
+    "lora-per-dim": {"--ratio": "per-dim"},
+    "lora-authors": {"--lora-init": "authors", "--lora-full-rank": "narrow", "--lora-learning-rate": "None"},
+}
+PHASE2 = {"today's": "lora-today", "A = 0 init": "lora-authors-init", "full-rank std": "lora-full-std",
+          "full-rank std + head": "lora-full-narrow", "PS lr": "lora-ps-lr", "per-dim ratio": "lora-per-dim",
+          "all of the authors'": "lora-authors"}
+
+
+def phase2_flags(options: dict[str, str]) -> tuple[str, ...]:
+    flags = {**PHASE2_TODAY, **options}
+    return tuple(x for item in flags.items() for x in item if not (item[0] == "--ratio" and item[1] == "joint"))
+
+
 ALL_METHODS: dict[str, Method] = {
     **METHODS,
+    **{name: Method(phase2_flags(options), base="ps") for name, options in PHASE2_OPTIONS.items()},
     **{name: Method(("--rank", str(r)), base="ps") for r, name in RANKS.items() if name != "ps+lora"},
     **{name: Method(("--rank", "8"), base="ps", switch=s) for s, name in SWITCHES.items()},
     **{name: Method(("--rank", "8", "--lora-layers", *layers), base="ps") for name, layers in LAYER_FLAGS.items()},
 }
-ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS}
+ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS, "phase2": PHASE2}
 EVALS_PER_RUN = 20
 EVAL_EPISODES = {True: 10, False: 32}  # by envs.is_mamujoco, as in the paper's tables
 # Estimated unloaded training SPS on one thread (measured at load 4-5 x 1.4; see Sizing).
@@ -127,6 +155,16 @@ GRIDS = {
                    {"walker3x2": 300_000, "2s3z": 200_000}),
     "layers": Grid(["halfcheetah2x3"], ["ps", *LAYERS.values()], [1, 2, 3],
                    {"halfcheetah2x3": 300_000}),
+    # The phase-2 ablation from shared PS checkpoints at the scripts' 30% switch, 3 seeds. 2s3z is left
+    # out: every phase-2 leg there reached a win rate of 1.00 within 20k steps of a 120k switch.
+    "phase2": Grid(["halfcheetah2x3", "walker3x2"], ["ps", "lora-today", "lora-authors-init", "lora-full-std",
+                   "lora-full-narrow", "lora-per-dim", "lora-authors"], [1, 2, 3],
+                   {"halfcheetah2x3": 1_000_000, "walker3x2": 1_000_000}),
+    "phase2-combat": Grid(["3s5z"], ["ps", "lora-today", "lora-authors-init", "lora-ps-lr", "lora-authors"],
+                          [1, 2, 3], {"3s5z": 300_000}),
+    # The decisive experiment: a budget where PS has slowed down, the paper's switch rule and a fixed one.
+    "decisive": Grid(["halfcheetah2x3", "3s5z"], ["ps", "ps+lora@0.3", "ps+lora@auto"], [1, 2, 3, 4, 5],
+                     {"halfcheetah2x3": 3_000_000, "3s5z": 1_000_000}),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
                   evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1, inference_rounds=1),
@@ -175,10 +213,14 @@ def write_results(cell: GridCell) -> None:
     for path in sorted(cell.path.glob("progress*.csv")):
         with open(path) as f:
             rows += list(csv.DictReader(f))
+    offset = cell.offset()
+    entropy = [[float(r["time/total_timesteps"]) + offset, float(r["losses/entropy"])] for r in rows
+               if r.get("eval/episodic_return") and r.get("losses/entropy")]  # at each eval
     sps = [float(r["charts/SPS"]) for r in rows if r.get("charts/SPS")]
     trainable = [float(r["params/actor_trainable"]) for r in rows if r.get("params/actor_trainable")]
     meta = {"algo": cell.algo, "env": cell.env, "method": cell.method, "seed": cell.seed, "budget": cell.budget,
-            "eval_interval": cell.eval_interval, "metric": metric(cell.env), "switch_step": cell.offset() or None,
+            "eval_interval": cell.eval_interval, "metric": metric(cell.env), "switch_step": offset or None,
+            "entropy": sorted(entropy),
             "n_agents": len(envs.make_env(cell.env).possible_agents),
             "actor_trainable": trainable[-1] if trainable else None,
             "median_sps": statistics.median(sps) if sps else None}
@@ -195,29 +237,70 @@ def run_cell(cell: GridCell) -> bool:
 
 
 # ---- Launchers ------------------------------------------------------------------------------------------
-class LocalLauncher:
+class Launcher:
+    """What `schedule` asks of a launcher; these defaults suit futures (local) and submitit's own watcher."""
+
+    slots = sys.maxsize  # cells it runs at once; `schedule` hands it no more than that
+
+    def submit(self, cells: list[GridCell]) -> list:
+        raise NotImplementedError
+
+    def refresh(self, jobs: list) -> None:
+        """Called once per poll with the jobs still running, before `done` is asked of each."""
+
+    def done(self, job) -> bool:
+        return job.done()
+
+    def succeeded(self, job) -> bool:
+        try:
+            return job.result() is not False
+        except Exception:  # a leg's non-zero exit behind CommandFunction, or a failed job
+            return False
+
+    def describe(self, job) -> str:
+        """What to print beside a failed cell."""
+        return ""
+
+
+class LocalLauncher(Launcher):
     def __init__(self, workers: int) -> None:
         self.pool = ThreadPoolExecutor(workers)
-        self.slots = workers  # cells it runs at once; `schedule` hands it no more than that
+        self.slots = workers
 
     def submit(self, cells: list[GridCell]) -> list:
         return [self.pool.submit(run_cell, cell) for cell in cells]
 
 
-class SubmititLauncher:
-    """Cells as Slurm job arrays through submitit; each job runs `reproduce.py --run-cell SPEC`."""
+class SlurmSilent(RuntimeError):
+    """Slurm's accounting has not answered for longer than `--slurm-timeout`."""
 
-    slots = sys.maxsize  # the cluster queues every cell
 
-    def __init__(self, folder: Path, cluster: str, partition: str | None, minutes: int, cpus: int) -> None:
+# Slurm job states of a job that may still run (every other state is final).
+SLURM_ACTIVE = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "RESIZING", "SUSPENDED",
+                "CONFIGURING", "COMPLETING", "SIGNALING", "STAGE_OUT", "STOPPED", "PREEMPTED"}
+SUBMITIT_SIGNAL_S = 90  # submitit signals a job this long before its time limit, then requeues or stops it
+
+
+class SubmititLauncher(Launcher):
+    """Cells as Slurm job arrays through submitit; each job runs `reproduce.py --run-cell SPEC`.
+
+    On a Slurm cluster the launcher reads the jobs' states itself, with one `sacct` call per poll:
+    submitit's watcher may wait up to 10 minutes between calls, and a job that dies without writing
+    its result (SIGKILL, out of memory, `scancel`) is only known from Slurm's accounting. When sacct
+    does not answer for `silence_s`, `refresh` raises `SlurmSilent` rather than wait forever."""
+
+    def __init__(self, folder: Path, cluster: str, partition: str | None, minutes: int, cpus: int,
+                 silence_s: float = 600.0) -> None:
         import submitit
 
-        self.submitit = submitit
+        self.submitit, self.cluster, self.silence_s = submitit, cluster, silence_s
         self.executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
         params = dict(timeout_min=minutes, cpus_per_task=cpus, name="lorasa-repro")
         if partition:
             params["slurm_partition"] = partition
         self.executor.update_parameters(**params)
+        self.states: dict[str, str] = {}  # job id ("12_3") -> Slurm state, from the last sacct call
+        self.heard = time.monotonic()  # the last time sacct answered
 
     def submit(self, cells: list[GridCell]) -> list:
         with self.executor.batch():  # one job array
@@ -225,15 +308,58 @@ class SubmititLauncher:
                 [sys.executable, str(SCRIPT), "--run-cell", json.dumps(cell.spec())], verbose=False)) for cell in cells]
         return jobs
 
+    def refresh(self, jobs: list) -> None:
+        if self.cluster != "slurm" or not jobs:
+            return
+        arrays = sorted({job.job_id.split("_")[0] for job in jobs})
+        try:
+            out = subprocess.run(["sacct", "-n", "-P", "-X", "-o", "JobID,State", "-j", ",".join(arrays)],
+                                 capture_output=True, text=True, timeout=30, check=True).stdout
+        except (OSError, subprocess.SubprocessError) as err:
+            silent = time.monotonic() - self.heard
+            if silent > self.silence_s:
+                detail = getattr(err, "stderr", None) or err
+                raise SlurmSilent(f"Slurm's accounting (sacct) has not answered for {silent:.0f} s "
+                                  f"(last error: {str(detail).strip()})") from None
+            return
+        self.heard = time.monotonic()
+        self.states.update(parse_sacct(out))
 
-def succeeded(job) -> bool:
-    try:
-        return job.result() is not False
-    except Exception:  # a failed Slurm job, or a leg's non-zero exit behind CommandFunction
-        return False
+    def done(self, job) -> bool:
+        if self.cluster != "slurm":
+            return job.done()
+        return job.paths.result_pickle.exists() or self.states.get(job.job_id, "PENDING") not in SLURM_ACTIVE
+
+    def succeeded(self, job) -> bool:
+        if self.cluster == "slurm" and not job.paths.result_pickle.exists():
+            return False  # it died before writing its result; asking submitit for it would wait
+        return super().succeeded(job)
+
+    def describe(self, job) -> str:
+        state = self.states.get(job.job_id, "")
+        return f"; Slurm job {job.job_id} {state}, job log {job.paths.stderr}".replace("  ", " ")
 
 
-def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
+def parse_sacct(out: str) -> dict[str, str]:
+    """`sacct -n -P -X -o JobID,State` lines -> {job id: state}; pending array ranges ("12_[3-5%2]")
+    expand to their elements, and "CANCELLED by 0" reads as CANCELLED."""
+    states = {}
+    for line in out.splitlines():
+        if "|" not in line:
+            continue
+        job_id, state = line.split("|")[:2]
+        state = state.split()[0] if state.strip() else "UNKNOWN"
+        if match := re.fullmatch(r"(\d+)_\[([\d,\-]+)(%\d+)?\]", job_id):
+            for part in match.group(2).split(","):
+                first, _, last = part.partition("-")
+                for index in range(int(first), int(last or first) + 1):
+                    states[f"{match.group(1)}_{index}"] = state
+        else:
+            states[job_id] = state
+    return states
+
+
+def schedule(cells: list[GridCell], launcher: Launcher, poll: float) -> list[GridCell]:
     """Run every unfinished cell, each once it can start (a paired LoRA cell once its base run has kept
     its switch checkpoint), with a progress bar over the grid. Returns the cells that failed.
 
@@ -254,13 +380,15 @@ def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
         if ready:
             running.update({c.path: (c, job) for c, job in zip(ready, launcher.submit(ready), strict=True)})
             todo = [cell for cell in todo if cell not in ready]
+        launcher.refresh([job for _, job in running.values()])
         for path, (cell, job) in list(running.items()):
-            if job.done():
+            if launcher.done(job):
                 del running[path]
                 bar.update(1)
-                if not succeeded(job):
+                if not launcher.succeeded(job):
                     failed.append(cell)
-                    tqdm.write(f"FAILED {cell.path.name} (log: {cell.runs_dir / cell.path.name}.log)")
+                    tqdm.write(f"FAILED {cell.path.name} (log: {cell.runs_dir / cell.path.name}.log"
+                               f"{launcher.describe(job)})")
         waiting = {cell.path for cell in todo} | set(running)
         for cell in [c for c in todo if c.base is not None and c.base not in waiting and c.start() is None]:
             todo.remove(cell)  # its base run is done or failed without the checkpoint it needs
@@ -271,6 +399,22 @@ def schedule(cells: list[GridCell], launcher, poll: float) -> list[GridCell]:
             time.sleep(poll)
     bar.close()
     return failed
+
+
+def check_slurm(partition: str | None, minutes: int) -> str | None:
+    """Why `--launcher slurm` cannot run here, in one line, or None."""
+    if shutil.which("sbatch") is None:
+        return ("--launcher slurm: sbatch is not on PATH (run this on a Slurm login node; to try the path on "
+                "one machine, start a local cluster with benchmarks/local_slurm.sh start)")
+    if minutes * 60 < SUBMITIT_SIGNAL_S + 90:
+        return (f"--time {minutes}: submitit signals a job {SUBMITIT_SIGNAL_S} s before its time limit and then "
+                "stops it, so give at least 3 minutes per cell")
+    if partition:
+        listed = subprocess.run(["sinfo", "-h", "-o", "%R"], capture_output=True, text=True, timeout=30)
+        names = sorted(set(listed.stdout.split()))
+        if listed.returncode == 0 and partition not in names:
+            return f"--partition {partition}: no such Slurm partition; this cluster has: {', '.join(names) or 'none'}"
+    return None
 
 
 def plan(cells: list[GridCell], workers: int) -> str:
@@ -312,6 +456,8 @@ def main() -> None:
     parser.add_argument("--partition", help="slurm: partition")
     parser.add_argument("--time", type=int, default=24 * 60, help="slurm: time limit per cell in minutes")
     parser.add_argument("--cpus", type=int, default=1, help="slurm: cpus per cell")
+    parser.add_argument("--slurm-timeout", type=float, default=600.0,
+                        help="slurm: stop waiting when Slurm's accounting (sacct) has not answered for this many s")
     parser.add_argument("--submitit-cluster", default="slurm", choices=["slurm", "local", "debug"],
                         help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
     parser.add_argument("--poll", type=float, help="seconds between checks of cells (default: 1 local, 10 slurm)")
@@ -352,10 +498,16 @@ def main() -> None:
         if opts.launcher == "local":
             launcher = LocalLauncher(opts.workers)
         else:
+            if opts.submitit_cluster == "slurm" and (problem := check_slurm(opts.partition, opts.time)):
+                sys.exit(f"error: {problem}")
             launcher = SubmititLauncher(runs_dir / "submitit", opts.submitit_cluster, opts.partition, opts.time,
-                                        opts.cpus)
+                                        opts.cpus, opts.slurm_timeout)
         # A local worker gets its next cell at the next check, so local checks are frequent.
-        failed = schedule(cells, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
+        try:
+            failed = schedule(cells, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
+        except SlurmSilent as err:
+            sys.exit(f"error: {err}. Stopped waiting; the cells that finished are kept, and the same command "
+                     "submits the rest (check the cluster with sinfo / squeue first)")
     import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
 
     report.report(cells, out, opts.reps or g.reps, ABLATIONS,

@@ -144,7 +144,7 @@ def weight_values(actor: torch.nn.Module, layers: Sequence[str] | None = None) -
     """
     all_layers = agent_layers(actor)
     if layers is None:
-        adapted = [n for n, layer in all_layers.items() if layer.lora_A is not None]
+        adapted = [n for n, layer in all_layers.items() if layer.adapted]
         layers = adapted or list(all_layers)
     unknown = sorted(set(layers) - set(all_layers))
     if unknown:
@@ -152,7 +152,7 @@ def weight_values(actor: torch.nn.Module, layers: Sequence[str] | None = None) -
     chosen = [all_layers[n] for n in layers]
     shared = np.concatenate([layer.weight.detach().double().cpu().numpy().ravel() for layer in chosen])
     deltas = [
-        layer.delta_weight().detach().double().cpu().numpy().ravel() for layer in chosen if layer.lora_A is not None
+        layer.delta_weight().detach().double().cpu().numpy().ravel() for layer in chosen if layer.adapted
     ]
     return shared, np.concatenate(deltas) if deltas else np.zeros(0)
 

@@ -37,6 +37,7 @@ class RecurrentBatch(NamedTuple):
     hidden: torch.Tensor  # (B, N, H): the actor's state before the chunk's first step
     index: torch.Tensor  # (B,): chunk ids, to look up per-chunk data the caller keeps (A2PO)
     agents: torch.Tensor | None = None  # the agents whose columns the batch holds (None: all N)
+    old_log_probs_dims: torch.Tensor | None = None  # (L, B, N, A): continuous actions, per action dim
 
 
 class MultiAgentRolloutBuffer(RolloutBuffer):
@@ -57,6 +58,7 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         self.num_envs, self.n_agents = num_envs, n_agents
         self.state_dim, self.hidden_size = state_dim, hidden_size
         self.n_actions = int(agent_action_space.n) if isinstance(agent_action_space, spaces.Discrete) else 0
+        self.action_dims = 0 if self.n_actions else int(np.prod(agent_action_space.shape))
         obs_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         super().__init__(num_steps, obs_space, agent_action_space, "cpu", gae_lambda, gamma, num_envs * n_agents)
 
@@ -68,6 +70,8 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         self.action_masks = np.ones((T, E, N, self.n_actions), np.float32) if self.n_actions else None
         self.hidden = np.zeros((T, E, N, self.hidden_size), np.float32)
         self.values_norm = np.zeros((T, E, N), np.float32)
+        # continuous actions: the rollout's log-prob of each action dim (for a per-dimension PPO ratio)
+        self.log_probs_dims = np.zeros((T, E, N, self.action_dims), np.float32) if self.action_dims else None
         self._chunks: tuple | None = None  # ((chunk_len, device), chunked fields) until the buffer changes
 
     def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
@@ -87,8 +91,10 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         alive: np.ndarray,
         action_masks: np.ndarray | None,
         hidden: torch.Tensor,
+        log_probs_dims: torch.Tensor | None = None,
     ) -> None:
-        """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`."""
+        """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`.
+        `log_probs_dims` `(E, N, A)`: the log-prob of each action dim (continuous actions; else not kept)."""
         pos, E, N = self.pos, self.num_envs, self.n_agents
         self._chunks = None
         self.states[pos] = states
@@ -97,6 +103,8 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
             self.action_masks[pos] = action_masks
         self.hidden[pos] = hidden.cpu().numpy()
         self.values_norm[pos] = values_norm.cpu().numpy()
+        if log_probs_dims is not None:
+            self.log_probs_dims[pos] = log_probs_dims.cpu().numpy()
         self.add(
             obs.reshape(E * N, -1),
             actions.reshape(E * N, -1),
@@ -131,6 +139,7 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
                 obs=self.per_agent(self.observations),
                 actions=self.per_agent(self.actions),
                 old_log_probs=self.per_agent(self.log_probs),
+                old_log_probs_dims=self.log_probs_dims,
                 returns=self.per_agent(self.returns),
                 old_values_norm=self.values_norm,
                 states=self.states,

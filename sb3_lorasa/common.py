@@ -204,13 +204,18 @@ def sample_actions(
 
 
 def action_log_probs(
-    out: torch.Tensor, log_std: torch.Tensor | None, action_masks: torch.Tensor | None, actions: torch.Tensor
+    out: torch.Tensor,
+    log_std: torch.Tensor | None,
+    action_masks: torch.Tensor | None,
+    actions: torch.Tensor,
+    per_dim: bool = False,
 ) -> torch.Tensor:
     """`action_distribution(out, log_std, action_masks).log_prob(actions)` (the same arithmetic, so the
-    same values: tests/test_fast_paths.py) without distribution objects, in the shape `out.shape[:-1]`."""
+    same values: tests/test_fast_paths.py) without distribution objects, in the shape `out.shape[:-1]`.
+    `per_dim` (continuous actions): one log-prob per action dim, shape `out.shape`, that sum to it."""
     if log_std is None:
         return _masked_log_softmax(out, action_masks).gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    return _gaussian_log_prob(actions, out, torch.ones_like(out) * log_std.exp())
+    return _gaussian_log_prob(actions, out, torch.ones_like(out) * log_std.exp(), per_dim)
 
 
 def _masked_log_softmax(out: torch.Tensor, action_masks: torch.Tensor | None) -> torch.Tensor:
@@ -221,10 +226,12 @@ def _masked_log_softmax(out: torch.Tensor, action_masks: torch.Tensor | None) ->
     return logits - logits.logsumexp(dim=-1, keepdim=True)
 
 
-def _gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """torch's Normal.log_prob, summed over the action dims as SB3 does."""
+def _gaussian_log_prob(
+    actions: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, per_dim: bool = False
+) -> torch.Tensor:
+    """torch's Normal.log_prob, summed over the action dims as SB3 does (unless `per_dim`)."""
     log_probs = -((actions - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
-    return log_probs.sum(-1)
+    return log_probs if per_dim else log_probs.sum(-1)
 
 
 def flat_actions(actions: torch.Tensor, discrete: bool) -> torch.Tensor:

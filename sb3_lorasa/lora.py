@@ -8,6 +8,13 @@ One layer covers every sharing scheme of the paper through an index table `group
     PS      n_groups = 1                      NPS        n_groups = n_agents
     SePS    n_groups = k clusters             +LoRA      per-agent A_i (r x in), B_i (out x r)
 
+Two initialisations give B_i A_i = 0 at the switch, so the policy starts unchanged: "peft" (A_i
+random, B_i = 0, as loralib and PEFT) and "authors" (A_i = 0, B_i ~ U(+-1/sqrt(r)), as the
+paper's code). On a narrow layer, where r >= min(in, out), a rank-r product can already express any
+delta while storing more numbers than the delta itself; there a layer can instead hold a full-rank,
+zero-initialised delta D_i (out x in) with scaling 1, as the authors' code does (`full_rank=True`),
+whose Adam steps move W + D_i exactly as the same steps would move W.
+
 All agents go through one batched matmul. With adapters, the layer forms the per-agent weights
 `W[g(i)] + (alpha / r) B_i A_i` inside the forward and does one batched matmul: at the paper's
 sizes (hidden 64, rank 8) that is cheaper than two thin matmuls `(x A^T) B^T`
@@ -35,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "LORA_INITS",
     "AgentLinear",
     "AgentGRU",
     "add_lora",
@@ -44,7 +52,10 @@ __all__ = [
     "lora_state_dict",
     "load_lora_state_dict",
     "agent_layers",
+    "narrow_layers",
 ]
+
+LORA_INITS = ("peft", "authors")
 
 
 def _default_groups(n_agents: int, n_groups: int) -> torch.Tensor:
@@ -59,7 +70,8 @@ class AgentLinear(nn.Module):
     """A linear layer with one weight per group of agents and optional per-agent LoRA adapters.
 
     Parameters: `weight (n_groups, out, in)`, `bias (n_groups, out)`; after `add_lora(rank)` also
-    `lora_A (n_agents, rank, in)` and `lora_B (n_agents, out, rank)` with `scaling = alpha / rank`.
+    `lora_A (n_agents, rank, in)` and `lora_B (n_agents, out, rank)` with `scaling = alpha / rank`,
+    or after `add_lora(rank, full_rank=True)` a full-rank `lora_delta (n_agents, out, in)`, scaling 1.
     `group_of_agent (n_agents,)` is a buffer, so it is saved in the state dict.
     """
 
@@ -104,6 +116,7 @@ class AgentLinear(nn.Module):
         self.lora_alpha = 0.0
         self.lora_A: nn.Parameter | None = None
         self.lora_B: nn.Parameter | None = None
+        self.lora_delta: nn.Parameter | None = None
         self._cache: tuple | None = None  # (key, tensors, params) of the last no-grad call
         self.reset_parameters()
         self._refresh_identity()
@@ -129,34 +142,52 @@ class AgentLinear(nn.Module):
 
     @property
     def scaling(self) -> float:
+        if self.lora_delta is not None:
+            return 1.0
         return self.lora_alpha / self.lora_rank if self.lora_rank else 0.0
 
-    def add_lora(self, rank: int, alpha: float | None = None) -> None:
-        """Add per-agent adapters of rank `rank`; the output is unchanged (B starts at zero).
+    @property
+    def adapted(self) -> bool:
+        """Whether the layer has per-agent adapters (a low-rank product or a full-rank delta)."""
+        return self.lora_A is not None or self.lora_delta is not None
 
-        Any positive rank is allowed. For `rank >= min(in, out)` the delta `B_i A_i` can be any
-        `out x in` matrix: a full-rank delta, as expressive as a separate layer per agent (NPS).
-        This happens on narrow layers such as a 2-action head at the paper's rank 8; the layer
-        still holds `rank * (in + out)` adapter parameters per agent, as the paper counts them.
+    def add_lora(self, rank: int, alpha: float | None = None, init: str = "peft", full_rank: bool = False) -> None:
+        """Add per-agent adapters of rank `rank`; the output is unchanged (B A = 0 at the start).
+
+        `init`: "peft" draws A from `nn.Linear`'s kaiming-uniform, U(+-1/sqrt(in)), and sets B = 0;
+        "authors" sets A = 0 and draws B from the same rule with fan-in r, U(+-1/sqrt(r)).
+        Any positive rank is allowed. For `rank >= min(in, out)` the product `B_i A_i` can be any
+        `out x in` matrix, as expressive as a separate layer per agent (NPS), while it stores
+        `rank * (in + out)` numbers per agent, as the paper counts them. `full_rank=True` instead
+        trains that delta itself, `lora_delta (n_agents, out, in)`, zero at the start, with scaling 1
+        (the authors' code on such narrow layers); `rank` and `alpha` then play no part.
         """
-        if self.lora_A is not None:
+        if self.adapted:
             raise ValueError("AgentLinear.add_lora: this layer already has adapters")
         if not isinstance(rank, int) or isinstance(rank, bool) or rank < 1:
             raise ValueError(f"AgentLinear.add_lora: rank must be a positive int, got {rank!r}")
+        if init not in LORA_INITS:
+            raise ValueError(f"AgentLinear.add_lora: init must be one of {', '.join(LORA_INITS)}, got {init!r}")
+        device, dtype = self.weight.device, self.weight.dtype
+        if full_rank:
+            shape = (self.n_agents, self.out_features, self.in_features)
+            self.lora_delta = nn.Parameter(torch.zeros(shape, device=device, dtype=dtype))
+            return
         alpha = float(rank if alpha is None else alpha)
         if not math.isfinite(alpha) or alpha <= 0:
             raise ValueError(f"AgentLinear.add_lora: alpha must be a positive number, got {alpha!r}")
-        device, dtype = self.weight.device, self.weight.dtype
-        lora_A = torch.empty(self.n_agents, rank, self.in_features, device=device, dtype=dtype)
-        for i in range(self.n_agents):
-            nn.init.kaiming_uniform_(lora_A[i], a=math.sqrt(5))
-        self.lora_A = nn.Parameter(lora_A)
-        self.lora_B = nn.Parameter(torch.zeros(self.n_agents, self.out_features, rank, device=device, dtype=dtype))
+        lora_A = torch.zeros(self.n_agents, rank, self.in_features, device=device, dtype=dtype)
+        lora_B = torch.zeros(self.n_agents, self.out_features, rank, device=device, dtype=dtype)
+        for i in range(self.n_agents):  # kaiming-uniform(a = sqrt(5)) bounds by the fan-in: in for A, r for B
+            nn.init.kaiming_uniform_(lora_A[i] if init == "peft" else lora_B[i], a=math.sqrt(5))
+        self.lora_A, self.lora_B = nn.Parameter(lora_A), nn.Parameter(lora_B)
         self.lora_rank = rank
         self.lora_alpha = alpha
 
     def delta_weight(self) -> torch.Tensor:
-        """The per-agent low-rank deltas `(alpha / r) B_i A_i`, shape `(n_agents, out, in)`."""
+        """The per-agent deltas `(alpha / r) B_i A_i` (or the full-rank `D_i`), shape `(n_agents, out, in)`."""
+        if self.lora_delta is not None:
+            return self.lora_delta
         if self.lora_A is None:
             return torch.zeros(
                 self.n_agents, self.out_features, self.in_features, device=self.weight.device, dtype=self.weight.dtype
@@ -172,6 +203,8 @@ class AgentLinear(nn.Module):
             base = self.weight if agents is None else self.weight[agents]
         else:
             base = self.weight[self.group_of_agent if agents is None else self.group_of_agent[agents]]
+        if self.lora_delta is not None:  # W[g(i)] + D_i
+            return base + (self.lora_delta if agents is None else self.lora_delta[agents])
         if self.lora_A is None:
             return base
         lora_A, lora_B = (self.lora_A, self.lora_B) if agents is None else (self.lora_A[agents], self.lora_B[agents])
@@ -194,7 +227,7 @@ class AgentLinear(nn.Module):
         autograd the result for all agents is cached until a parameter changes (see the module
         docstring), so a rollout forms `W + s B A` once, not at every step.
         """
-        if self.n_groups == 1 and self.lora_A is None:
+        if self.n_groups == 1 and not self.adapted:
             return self.weight[0], None if self.bias is None else self.bias[0]
         if agents is not None or torch.is_grad_enabled():
             return self.agent_weight(agents), self.agent_bias(agents)
@@ -213,7 +246,8 @@ class AgentLinear(nn.Module):
     def _cached(self) -> tuple:
         """`(weight, bias, weight (N, in, out), bias (N, 1, out))` of all agents, outside autograd."""
         params = self._parameters  # not nn.Module's __getattr__: this runs for every layer at every rollout step
-        own = (params["weight"], params.get("bias"), params.get("lora_A"), params.get("lora_B"), self.group_of_agent)
+        names = ("weight", "bias", "lora_A", "lora_B", "lora_delta")
+        own = (*(params.get(name) for name in names), self.group_of_agent)
         key = [self.lora_alpha, torch.is_inference_mode_enabled()]
         for t in own:
             if t is not None:
@@ -233,7 +267,7 @@ class AgentLinear(nn.Module):
     @property
     def per_agent(self) -> bool:
         """Whether agents use different weights (a 3-D effective weight), so the forward is a bmm."""
-        return self.n_groups > 1 or self.lora_A is not None
+        return self.n_groups > 1 or self.adapted
 
     def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None, agent_major: bool = False) -> torch.Tensor:
         """`x (..., n_agents, in)`, or `(..., len(agents), in)` holding the columns of `agents` only.
@@ -258,6 +292,8 @@ class AgentLinear(nn.Module):
         )
         if self.lora_A is not None:
             text += f", lora_rank={self.lora_rank}, lora_alpha={self.lora_alpha:g}"
+        if self.lora_delta is not None:
+            text += ", lora_full_rank=True"
         return text
 
 
@@ -385,28 +421,47 @@ def _select(layers: dict[str, AgentLinear], names: Iterable[str] | None) -> dict
     return {n: m for n, m in layers.items() if n in chosen}
 
 
+def narrow_layers(module: nn.Module, rank: int, layers: Iterable[str] | None = None) -> list[str]:
+    """Names of the (selected) layers where `rank >= min(in, out)`: there a rank-r product stores more
+    numbers than the full `out x in` delta it can express (the std parameter, a 2-3 action mean head)."""
+    return [
+        name
+        for name, layer in _select(agent_layers(module), layers).items()
+        if rank >= min(layer.in_features, layer.out_features)
+    ]
+
+
 def add_lora(
-    module: nn.Module, rank: int, alpha: float | None = None, layers: Iterable[str] | None = None
+    module: nn.Module,
+    rank: int,
+    alpha: float | None = None,
+    layers: Iterable[str] | None = None,
+    init: str = "peft",
+    full_rank: Iterable[str] = (),
 ) -> nn.Module:
     """Phase 2 of LoRASA: freeze every parameter of `module`, then add trainable per-agent adapters.
 
-    `layers` picks layers by name (default: every agent-indexed layer). Returns `module`.
+    `layers` picks layers by name (default: every agent-indexed layer); `init` is the adapters'
+    initialisation (`AgentLinear.add_lora`); the layers named in `full_rank` (a subset of `layers`)
+    get a full-rank, zero-initialised delta instead of a rank-r product. Returns `module`.
     """
     targets = _select(agent_layers(module), layers)
     if not targets:
         raise ValueError("add_lora: the module has no AgentLinear / AgentGRU layers")
+    full = set(_select(targets, full_rank)) if full_rank else set()
     for p in module.parameters():
         p.requires_grad_(False)
-    for layer in targets.values():
-        layer.add_lora(rank, alpha)
+    for name, layer in targets.items():
+        layer.add_lora(rank, alpha, init, full_rank=name in full)
     return module
 
 
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
-    """The adapter parameters (`lora_A`, `lora_B` of every adapted layer)."""
-    return [
-        p for layer in agent_layers(module).values() if layer.lora_A is not None for p in (layer.lora_A, layer.lora_B)
-    ]
+    """The adapter parameters (`lora_A`, `lora_B` or `lora_delta` of every adapted layer)."""
+    params = []
+    for layer in agent_layers(module).values():
+        params += [p for p in (layer.lora_A, layer.lora_B, layer.lora_delta) if p is not None]
+    return params
 
 
 def merge_lora(module: nn.Module) -> nn.Module:
@@ -416,7 +471,7 @@ def merge_lora(module: nn.Module) -> nn.Module:
     """
     merged = copy.deepcopy(module)
     for layer in agent_layers(merged).values():
-        if layer.lora_A is None:
+        if not layer.adapted:
             continue
         with torch.no_grad():
             weight = layer.agent_weight().clone()
@@ -427,7 +482,7 @@ def merge_lora(module: nn.Module) -> nn.Module:
         layer.n_groups = layer.n_agents
         layer.group_of_agent = torch.arange(layer.n_agents, device=weight.device)
         layer._refresh_identity()
-        layer.lora_A = layer.lora_B = None
+        layer.lora_A = layer.lora_B = layer.lora_delta = None
         layer.lora_rank, layer.lora_alpha = 0, 0.0
     return merged
 
@@ -438,26 +493,51 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 def lora_state_dict(module: nn.Module) -> dict[str, dict]:
-    """Adapters only: `{layer name: {"lora_A", "lora_B", "alpha"}}`, a small file to ship beside the backbone."""
-    return {
-        name: {
-            "lora_A": layer.lora_A.detach().clone(),
-            "lora_B": layer.lora_B.detach().clone(),
-            "alpha": layer.lora_alpha,
-        }
-        for name, layer in agent_layers(module).items()
-        if layer.lora_A is not None
-    }
+    """Adapters only, a small file to ship beside the backbone: `{layer name: {"lora_A", "lora_B",
+    "alpha"}}`, or `{layer name: {"delta"}}` for a full-rank delta."""
+    state = {}
+    for name, layer in agent_layers(module).items():
+        if layer.lora_delta is not None:
+            state[name] = {"delta": layer.lora_delta.detach().clone()}
+        elif layer.lora_A is not None:
+            state[name] = {
+                "lora_A": layer.lora_A.detach().clone(),
+                "lora_B": layer.lora_B.detach().clone(),
+                "alpha": layer.lora_alpha,
+            }
+    return state
+
+
+def _check_adapter_entry(name: str, layer: AgentLinear, entry: dict) -> None:
+    """A saved adapter must fit its layer: shapes, and the kind and rank of adapters it already has."""
+    what = f"load_lora_state_dict: layer {name!r}:"
+    fits = f"(n_agents={layer.n_agents}, in={layer.in_features}, out={layer.out_features})"
+    if "delta" in entry:
+        delta = entry["delta"]
+        if tuple(delta.shape) != (layer.n_agents, layer.out_features, layer.in_features):
+            raise ValueError(f"{what} saved full-rank delta {tuple(delta.shape)} does not fit {fits}")
+        if layer.lora_A is not None:
+            raise ValueError(f"{what} the module has a rank-{layer.lora_rank} adapter, the file a full-rank delta")
+        return
+    A, B = entry["lora_A"], entry["lora_B"]
+    expected_A = (layer.n_agents, A.shape[1], layer.in_features)
+    expected_B = (layer.n_agents, layer.out_features, A.shape[1])
+    if tuple(A.shape) != expected_A or tuple(B.shape) != expected_B:
+        raise ValueError(f"{what} saved lora_A {tuple(A.shape)} / lora_B {tuple(B.shape)} do not fit {fits}")
+    if layer.lora_delta is not None:
+        raise ValueError(f"{what} the module has a full-rank delta, the file a rank-{A.shape[1]} adapter")
+    if layer.lora_A is not None and layer.lora_rank != A.shape[1]:
+        raise ValueError(f"{what} rank mismatch (module {layer.lora_rank}, file {A.shape[1]})")
 
 
 def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module:
     """Load adapters saved by `lora_state_dict`. Layers without adapters get them (frozen backbone).
 
-    The saved layer set, agent count and ranks must match the module; a mismatch raises
-    `ValueError` naming it. Returns `module`.
+    The saved layer set, agent count, kinds (rank-r or full-rank) and ranks must match the module;
+    a mismatch raises `ValueError` naming it. Returns `module`.
     """
     layers = agent_layers(module)
-    adapted = {n for n, layer in layers.items() if layer.lora_A is not None}
+    adapted = {n for n, layer in layers.items() if layer.adapted}
     unknown = sorted(set(state) - set(layers))
     if unknown:
         raise ValueError(f"load_lora_state_dict: saved adapters for layers the module does not have: {unknown}")
@@ -467,23 +547,18 @@ def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module
             f"file has {sorted(state)}"
         )
     for name, entry in state.items():
-        layer, A, B = layers[name], entry["lora_A"], entry["lora_B"]
-        expected_A = (layer.n_agents, A.shape[1], layer.in_features)
-        expected_B = (layer.n_agents, layer.out_features, A.shape[1])
-        if tuple(A.shape) != expected_A or tuple(B.shape) != expected_B:
-            raise ValueError(
-                f"load_lora_state_dict: layer {name!r}: saved lora_A {tuple(A.shape)} / lora_B {tuple(B.shape)} "
-                f"do not fit (n_agents={layer.n_agents}, in={layer.in_features}, out={layer.out_features})"
-            )
-        if layer.lora_A is not None and layer.lora_rank != A.shape[1]:
-            raise ValueError(
-                f"load_lora_state_dict: layer {name!r}: rank mismatch (module {layer.lora_rank}, file {A.shape[1]})"
-            )
+        _check_adapter_entry(name, layers[name], entry)
     if not adapted:
         for p in module.parameters():
             p.requires_grad_(False)
     for name, entry in state.items():
         layer = layers[name]
+        if "delta" in entry:
+            if layer.lora_delta is None:
+                layer.add_lora(1, full_rank=True)
+            with torch.no_grad():
+                layer.lora_delta.copy_(entry["delta"])
+            continue
         if layer.lora_A is None:
             layer.add_lora(int(entry["lora_A"].shape[1]), entry["alpha"])
         with torch.no_grad():

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_lorasa.lora import AgentGRU, AgentLinear
+from sb3_lorasa.lora import AgentGRU, AgentLinear, agent_layers, narrow_layers
 
 ACTOR_LAYERS = ("fc1", "fc2", "fc3", "gru.input_proj", "gru.hidden_proj", "fc6", "head")
 SHARING_MODES = ("ps", "nps", "mtl", "seps")
@@ -31,6 +31,19 @@ SHARING_MODES = ("ps", "nps", "mtl", "seps")
 # dim, as in the paper's code (HATRPO/HARL's parametrisation). The std stays in (0, 0.5): it can
 # neither blow up nor collapse to 0 within a few updates; p starts at 1, so std starts at 0.37.
 STD_SCALE, STD_LOGIT_INIT = 0.5, 1.0
+# Where phase 2 trains a full-rank, zero-initialised delta instead of a rank-r product (--lora-full-rank):
+# nowhere; on the std parameter only; or on every layer with r >= min(in, out), as the authors' code.
+FULL_RANK_CHOICES = ("none", "std", "narrow")
+
+
+def full_rank_layers(actor: nn.Module, rank: int, choice: str, layers: Sequence[str]) -> list[str]:
+    """The actor layers of `layers` that get a full-rank delta under `--lora-full-rank choice`."""
+    if choice not in FULL_RANK_CHOICES:
+        raise ValueError(f"--lora-full-rank: choose from {', '.join(FULL_RANK_CHOICES)}, got {choice!r}")
+    narrow = narrow_layers(actor, rank, layers)
+    if choice == "std":
+        return [name for name in narrow if name == "head.std_logit"]
+    return narrow if choice == "narrow" else []
 
 
 def layer_init(layer: AgentLinear, gain: float = float(np.sqrt(2))) -> AgentLinear:
@@ -140,6 +153,20 @@ class RecurrentActor(nn.Module):
         calls without autograd (rollouts, evaluation) stay eager, with the cached per-agent weights."""
         self.compiled_forward = torch.compile(RecurrentActor.forward) if enabled else None
         return self
+
+    @torch.no_grad()
+    def diagnostics(self) -> dict[str, float]:
+        """For the logs, what shows a collapse in phase 2: each agent's mean action std (continuous
+        actions) and, per adapted layer, the mean over agents of the delta's Frobenius norm."""
+        result = {}
+        if not self.discrete:
+            std = self.head.log_std().exp()
+            std = std.expand(self.n_agents, -1) if std.dim() == 1 else std
+            result.update({f"policy/std_agent{i}": float(s) for i, s in enumerate(std.mean(-1))})
+        for name, layer in agent_layers(self).items():
+            if layer.adapted:
+                result[f"lora/delta_norm/{name}"] = float(torch.linalg.matrix_norm(layer.delta_weight()).mean())
+        return result
 
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.zeros(batch, self.n_agents, self.hidden_size, device=device)

@@ -2,6 +2,7 @@
 
 import csv
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
@@ -43,3 +44,12 @@ def read_csv(run_dir: Path, name: str = "progress.csv") -> list[dict]:
 def last(rows: list[dict], key: str) -> float:
     """The last logged value of a metric."""
     return float([r[key] for r in rows if r.get(key, "") != ""][-1])
+
+
+REPRODUCE_FAST = ["--poll", "0.2", "--reps", "200"]
+
+
+def reproduce_cli(*args: str, timeout: int = 300, **kwargs) -> subprocess.CompletedProcess:
+    """benchmarks/reproduce.py in a process, with quick polls and few bootstrap resamples."""
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *args, *REPRODUCE_FAST],
+                          capture_output=True, text=True, timeout=timeout, cwd=ROOT, **kwargs)

@@ -79,11 +79,15 @@ def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
         assert set(entry) == {"lora_A", "lora_B", "alpha"}  # the adapter file holds only adapters
 
 
-@pytest.mark.parametrize("env", [COMBAT, "walker3x2"])
-def test_resume_equals_straight_run(tmp_path, env):
+AUTHORS_PHASE2 = dict(lora_init="authors", lora_full_rank="narrow", ratio="per-dim")
+
+
+@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", {}), ("walker3x2", AUTHORS_PHASE2)])
+def test_resume_equals_straight_run(tmp_path, env, options):
     """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half).
-    On MaMuJoCo the envs are restored mid-episode from envs.pkl."""
-    common = dict(rank=4, switch_step=400)
+    On MaMuJoCo the envs are restored mid-episode from envs.pkl. With the authors' phase 2 the
+    std and the mean head hold full-rank deltas, and the ratio is per action dim."""
+    common = dict(rank=4, switch_step=400, **options)
     straight = mappo.main(quick_args(tmp_path, env, "straight", total_timesteps=1600, **common))
     first = mappo.main(quick_args(tmp_path, env, "halves", total_timesteps=800, **common))
     resumed = mappo.main(replace(quick_args(tmp_path, env, "ignored", total_timesteps=1600), resume=str(first)))
@@ -94,9 +98,12 @@ def test_resume_equals_straight_run(tmp_path, env):
     for part in ("actor", "critic"):
         for key, value in a[part].items():
             assert torch.equal(value, b[part][key]), (part, key)
+    if env != COMBAT:  # walker's 3 actions < rank 4: the mean head is a narrow layer
+        assert ("delta" in a_adapters["head.mean"]) == bool(options)
     for layer, entry in a_adapters.items():
-        assert torch.equal(entry["lora_A"], b_adapters[layer]["lora_A"])
-        assert torch.equal(entry["lora_B"], b_adapters[layer]["lora_B"])
+        assert entry.keys() == b_adapters[layer].keys()
+        for key, value in entry.items():
+            assert torch.equal(value, b_adapters[layer][key]) if key != "alpha" else value == b_adapters[layer][key]
     assert a["value_norm"] == b["value_norm"]
     straight_rows = read_csv(straight)
     resumed_rows = read_csv(resumed, "progress_resumed_at_800.csv")
@@ -122,6 +129,7 @@ def test_eval_only_merges_adapters(tmp_path, capsys):
         (dict(rank=8, switch_step=10_000), "--switch-step (10000) must lie in"),
         (dict(num_steps=55), "multiple of --chunk-len"),
         (dict(lora_layers=("fc1", "fc9")), "--lora-layers: unknown ['fc9']"),
+        (dict(env=COMBAT, ratio="per-dim"), "--ratio per-dim needs continuous actions"),
     ],
 )
 def test_bad_flags_raise_config_error(tmp_path, overrides, message):

@@ -2,12 +2,11 @@
 figures, claims), the Slurm path through submitit's local executor, and the grid's auto-switch legs."""
 
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
-from _scripts import ROOT
+from _scripts import ROOT, reproduce_cli
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import grid  # noqa: E402
@@ -17,18 +16,8 @@ import reproduce  # noqa: E402
 pytest.importorskip("rliable")
 pytest.importorskip("submitit")
 
-FAST = ["--poll", "0.2", "--reps", "200"]
-
-
-def reproduce_cli(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *args, *FAST],
-                          capture_output=True, text=True, timeout=timeout, cwd=ROOT)
-
-
-def test_smoke_grid_runs_reuses_aggregates_and_plots(tmp_path):
-    runs, out = tmp_path / "runs", tmp_path / "out"
-    done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(out), "--policy-episodes", "1")
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
+    runs, out = smoke_grid  # conftest.py: `reproduce.py --grid smoke` with the local launcher
 
     merged = json.loads((out / "marl_eval.json").read_text())
     seed = merged["combat"]["3m"]["mappo_ps"]["seed_1"]
@@ -162,7 +151,7 @@ def test_local_schedule_hands_out_cells_as_workers_free_up_lora_cells_first(tmp_
         def result(self):
             return True
 
-    class OneWorker:  # runs a cell at once, as if it had trained: a base also keeps its switch checkpoint
+    class OneWorker(reproduce.Launcher):  # runs a cell at once as if it had trained; a base keeps its switch
         slots = 1
 
         def submit(self, batch):
