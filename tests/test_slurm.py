@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -74,6 +75,9 @@ def test_killed_and_cancelled_jobs_are_reported_and_a_rerun_submits_only_them(cl
     args = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *small_grid(runs, "1 2 3", 8000),
             "--poll", "0.2", "--reps", "200"]
     grid = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[tuple[float, str]] = []  # (when, line) of the grid's output
+    reader = threading.Thread(target=lambda: lines.extend((time.monotonic(), line) for line in grid.stdout))
+    reader.start()
     try:
         deadline = time.monotonic() + 120
         while not (running := [j for j, state in our_jobs().items() if j.endswith("_1") and state == "RUNNING"]):
@@ -83,14 +87,16 @@ def test_killed_and_cancelled_jobs_are_reported_and_a_rerun_submits_only_them(cl
         subprocess.run(["scancel", "--signal=KILL", "--full", f"{array}_1"], check=True)  # seed 2: SIGKILL
         subprocess.run(["scancel", f"{array}_2"], check=True)  # seed 3: cancelled, pending or running
         killed_at = time.monotonic()
-        output, _ = grid.communicate(timeout=120)
+        grid.wait(timeout=300)
     finally:
         grid.kill()
-    assert time.monotonic() - killed_at < 60  # reported within a bounded time, not a hang
+        reader.join()
+    output = "".join(line for _, line in lines)
     assert grid.returncode == 1, output[-3000:]
     for seed in (2, 3):
         name = f"3m__mappo__ps__{seed}__8k"
-        line = next(line for line in output.splitlines() if line.startswith(f"FAILED {name}"))
+        when, line = next((t, line) for t, line in lines if line.startswith(f"FAILED {name}"))
+        assert when - killed_at < 30, line  # reported within a bounded time, while seed 1 still runs
         assert f"log: {runs / name}.log" in line and f"Slurm job {array}_{seed - 1} " in line, line
     assert "error: 2 cells failed: 3m__mappo__ps__2__8k, 3m__mappo__ps__3__8k" in output
     finished = runs / "3m__mappo__ps__1__8k"
