@@ -107,6 +107,7 @@ from sb3_lorasa.common import (
     make_vec_env,
     restore_vec_env,
     rng_state,
+    run_cli,
     run_metadata,
     sample_actions,
     save_checkpoint,
@@ -115,6 +116,7 @@ from sb3_lorasa.common import (
     warn_version_changes,
     write_gif,
     write_metadata,
+    writing,
 )
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, full_rank_layers
@@ -492,12 +494,14 @@ def main(args: Args) -> Path:
         run_dir = Path(args.runs_dir) / run_name
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run folder {str(run_dir)!r} already has checkpoints: use --resume {run_dir}")
-        run_dir.mkdir(parents=True, exist_ok=True)
+        with writing("the run folder", run_dir.parent):
+            run_dir.mkdir(parents=True, exist_ok=True)
         env_state = None
     write_metadata(run_dir, metadata, global_step if resumed else None)
     # A resumed run writes a new CSV file: SB3's CSV writer truncates the file it opens.
     csv_name = f"progress_resumed_at_{global_step}.csv" if resumed else "progress.csv"
-    formats = [CSVOutputFormat(str(run_dir / csv_name)), TensorBoardOutputFormat(str(run_dir))]
+    with writing("the run's logs", run_dir):
+        formats = [CSVOutputFormat(str(run_dir / csv_name)), TensorBoardOutputFormat(str(run_dir))]
     if not args.progress_bar:
         formats.append(HumanOutputFormat(sys.stdout))
     logger = Logger(str(run_dir), formats)
@@ -575,7 +579,7 @@ def main(args: Args) -> Path:
         file=sys.stderr,
     )
 
-    with GracefulInterrupt() as interrupt:
+    with GracefulInterrupt(run_dir, f"algos/{ALGO}_lora.py") as interrupt:  # an error ends with a resume hint
         while global_step < args.total_timesteps and not interrupt.requested:
             iteration_start = time.perf_counter()
             if phase == 1 and args.rank > 0 and switch_due(args.switch_step, global_step, evals, args.total_timesteps):
@@ -749,7 +753,8 @@ def main(args: Args) -> Path:
                     evals.append((global_step, switch_metric(result)))
                 tqdm.write(f"step {global_step}: eval " + ", ".join(f"{k} {v:.3f}" for k, v in result.items()))
                 next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
-            logger.dump(global_step)
+            with writing("the run's logs", run_dir):
+                logger.dump(global_step)
             progress.update(T * E)
             postfix = {"SPS": int(T * E / (time.perf_counter() - iteration_start)), "phase": phase}
             if recent_returns:
@@ -801,10 +806,4 @@ def eval_only(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    cli_args = tyro.cli(Args)
-    try:
-        main(cli_args)
-    except ConfigError as err:
-        sys.exit(f"error: {err}")
-    except NonFiniteLoss as err:
-        sys.exit(f"error: {err}; stopped, the last good checkpoint is kept")
+    run_cli(main, tyro.cli(Args), one_line=(NonFiniteLoss,))

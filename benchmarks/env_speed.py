@@ -7,7 +7,8 @@ so all follow the same trajectory; episode resets are timed. The envs take turns
 each, for `--rounds` rounds; a table cell is the median over rounds of steps/s, and a ratio is the
 median over rounds of (env steps/s / raw steps/s in the same round). Turns of a few milliseconds
 let load from other processes hit all envs alike, which makes the ratios stable on a shared machine.
-The last column is ours wrapped in `ArrayEnv` (the arrays the training scripts step), for scale.
+Then ours wrapped in `ArrayEnv` (the arrays the training scripts step), for scale, with and without
+its checks of the env's outputs; the last column is the speed with checks over the speed without.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def runners(name: str) -> dict[str, Runner]:
     raw = gr.single_agent_env.unwrapped
     ours = mamujoco_env(name)
     array_env = ArrayEnv(mamujoco_env(name))
+    unchecked_env = ArrayEnv(mamujoco_env(name), check_outputs=False)
     rng = np.random.default_rng(0)
     global_actions = rng.uniform(-1, 1, (N_POOL, raw.action_space.shape[0])).astype(np.float32)
     dict_actions = [gr.map_global_action_to_local_actions(a) for a in global_actions]
@@ -75,15 +77,19 @@ def runners(name: str) -> dict[str, Runner]:
 
         return step
 
-    def array_step(t: int) -> bool:
-        _, _, terminated, truncated, _ = array_env.step(array_actions[t])
-        return terminated or truncated
+    def array_step(env: ArrayEnv) -> Callable[[int], bool]:
+        def step(t: int) -> bool:
+            _, _, terminated, truncated, _ = env.step(array_actions[t])
+            return terminated or truncated
+
+        return step
 
     return {
         "raw": Runner(raw_step, raw_reset),
         "gr": Runner(pz_step(gr), lambda: gr.reset(seed=0)),
         "ours": Runner(pz_step(ours), lambda: ours.reset(seed=0)),
-        "array": Runner(array_step, lambda: array_env.reset(seed=0)),
+        "array": Runner(array_step(array_env), lambda: array_env.reset(seed=0)),
+        "unchecked": Runner(array_step(unchecked_env), lambda: unchecked_env.reset(seed=0)),
     }
 
 
@@ -96,7 +102,9 @@ def bench(name: str, chunk: int, rounds: int) -> tuple[dict[str, float], dict[st
             sps[key].append(runner.steps_per_s(chunk))
     raw = np.array(sps["raw"])
     medians = {k: float(np.median(v)) for k, v in sps.items()}
-    return medians, {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
+    ratios = {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
+    ratios["checks"] = float(np.median(np.array(sps["array"]) / np.array(sps["unchecked"])))
+    return medians, ratios
 
 
 def main() -> None:
@@ -105,12 +113,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     args = parser.parse_args()
-    print("| scenario | raw env steps/s | gymnasium-robotics (x raw) | ours (x raw) | ours in ArrayEnv (x raw) |")
-    print("|---|---:|---:|---:|---:|")
+    print("| scenario | raw env steps/s | gymnasium-robotics (x raw) | ours (x raw) | ours in ArrayEnv (x raw) | "
+          "ArrayEnv, output checks off (x raw) | checks on / off |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for name in args.scenarios:
         sps, ratio = bench(name, args.chunk, args.rounds)
-        cells = [f"{sps[k]:,.0f} ({ratio[k]:.2f}x)" for k in ("gr", "ours", "array")]
-        print(f"| {name} | {sps['raw']:,.0f} | " + " | ".join(cells) + " |", flush=True)
+        cells = [f"{sps[k]:,.0f} ({ratio[k]:.2f}x)" for k in ("gr", "ours", "array", "unchecked")]
+        print(f"| {name} | {sps['raw']:,.0f} | " + " | ".join(cells) + f" | {ratio['checks']:.3f}x |", flush=True)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 from pettingzoo.utils.env import ParallelEnv
 
+from envs._checks import EnvOutputError
 from envs.array_env import ArrayEnv
 
 MAMUJOCO_SCENARIOS = ("halfcheetah2x3", "ant4x2", "walker3x2", "humanoid9|8", "humanoid9x8")
@@ -83,4 +84,4 @@ def make_env(name: str, **kwargs: Any) -> ParallelEnv:
     )
 
 
-__all__ = ["ArrayEnv", "make_env", "register", "list_envs", "is_mamujoco", "MAMUJOCO_SCENARIOS", "COMBAT_MAPS"]
+__all__ = ["ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco", "MAMUJOCO_SCENARIOS", "COMBAT_MAPS"]

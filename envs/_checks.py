@@ -1,4 +1,5 @@
-"""Small helpers for the envs' input checks: reading an integer action and naming bad input in one line."""
+"""Small helpers for the envs' checks: reading an integer action, naming bad input in one line, and the
+error for an env whose outputs are wrong."""
 
 from __future__ import annotations
 
@@ -37,3 +38,8 @@ def describe(value: Any, limit: int = 60) -> str:
         text = f"<{type(value).__name__} object>"
     text = " ".join(text.split())  # arrays print on several lines
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class EnvOutputError(ValueError):
+    """An env returned something the training cannot use (a NaN, a wrong shape, a missing flag, ...).
+    The message is one line naming the env, the step, the agent and what was wrong."""

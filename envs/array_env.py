@@ -11,6 +11,7 @@ for any single-agent env.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -19,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
-from envs._checks import as_int, describe
+from envs._checks import EnvOutputError, as_int, describe
 
 _NO_INFO: dict = {}  # stands in for a missing agent info (never written to)
 _MISSING = object()
@@ -55,10 +56,19 @@ class ArrayEnv(gymnasium.Env):
     still raises. The env checkers step unmasked random actions, so they pass where every action
     is legal or where the env replaces illegal ones.
     Every reset() and step() returns fresh arrays, so callers (vec envs, replay buffers) may keep them.
+
+    The env's outputs are checked at this boundary (`check_outputs`, on by default; about 1-2% of a
+    MaMuJoCo step, benchmarks/env_speed.py): each live agent's observation has its space's size,
+    real numbers and no NaN/inf; so has the state; rewards are finite; every live agent has its
+    terminated and truncated flags and does not vanish from the observations without one; an action
+    mask has at most the agent's number of actions (a shorter one is zero-padded) and allows one. A failure raises
+    `EnvOutputError`, one line naming the env (`name`), the step since reset, the agent and the fault.
     """
 
-    def __init__(self, parallel_env: ParallelEnv):
+    def __init__(self, parallel_env: ParallelEnv, name: str | None = None, check_outputs: bool = True):
         self.env = parallel_env
+        self.name = name or type(parallel_env).__name__
+        self.check_outputs = check_outputs
         self.agents: list[str] = list(parallel_env.possible_agents)
         self.n_agents = len(self.agents)
         self.render_mode = getattr(parallel_env, "render_mode", None)
@@ -131,6 +141,10 @@ class ArrayEnv(gymnasium.Env):
         self._set_live([])  # no agent acts before reset()
         self._episode_return, self._episode_length = 0.0, 0
 
+    def _fail(self, agent: str | None, problem: str) -> EnvOutputError:
+        where = f"env {self.name!r}, " + ("reset" if self._episode_length == 0 else f"step {self._episode_length}")
+        return EnvOutputError(f"{where}, {'agent ' + repr(agent) + ': ' if agent else ''}{problem}")
+
     def _set_live(self, live: list[int]) -> None:
         """The agents that act from now on (indices), and what step() needs about them."""
         agents = self.agents
@@ -156,6 +170,9 @@ class ArrayEnv(gymnasium.Env):
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         live, live_agents, obs_fills = self._live, self._live_agents, self._live_obs_fills
         obs, rewards, terminations, truncations, infos = self.env.step(self._agent_actions(action))
+        self._episode_length += 1
+        if self.check_outputs:
+            self._check_step(obs, rewards, terminations, truncations)
 
         reward = float(sum(rewards.values()) / len(rewards)) if rewards else 0.0
         any_truncated = any(truncations.values())
@@ -174,34 +191,77 @@ class ArrayEnv(gymnasium.Env):
             if len(still) != len(live):
                 self._set_live(still)
         self._episode_return += reward
-        self._episode_length += 1
 
         info = self._merge_infos(infos)
         if terminated or truncated:
             info["episode"] = {"r": self._episode_return, "l": self._episode_length}
         return self._observation(obs, infos, obs_fills), reward, terminated, truncated, info
 
+    def _check_step(self, obs: dict, rewards: dict, terminations: dict, truncations: dict) -> None:
+        """The flags and rewards of a step (observations are checked as they are filled in)."""
+        for agent in self._live_agents:
+            if agent not in obs and not (terminations.get(agent) or truncations.get(agent)):
+                raise self._fail(agent, "vanished from the observations without terminating or truncating")
+            if agent not in terminations or agent not in truncations:
+                flags = [name for name, d in (("terminated", terminations), ("truncated", truncations)) if agent not in d]
+                raise self._fail(agent, f"no {' and no '.join(flags)} flag for an agent that acted")
+        if not math.isfinite(sum(rewards.values())):
+            agent, value = next((a, r) for a, r in rewards.items() if not math.isfinite(r))
+            raise self._fail(agent, f"reward {describe(value)} is not a finite number")
+
+    def _bad_obs(self, x: Any, size: int) -> str | None:
+        """What is wrong with the dtype or size of one agent's observation, or None (NaN and inf are
+        found once for all agents, in the filled array)."""
+        array = x if type(x) is np.ndarray else np.asarray(x)
+        if array.dtype.kind not in "biuf":
+            return f"observation has dtype {array.dtype}, expected real numbers"
+        if array.size != size:
+            return f"observation has shape {array.shape}, expected {size} values"
+        return None
+
     def _observation(self, obs: dict, infos: dict, obs_fills: list[tuple]) -> dict[str, np.ndarray]:
         """Fresh arrays for this step (callers may keep them); `obs_fills` are those of the agents
         that acted, whose (final) obs are reported."""
-        obs_array = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        # One buffer holds the observations and the state, so one call finds a NaN or inf in either.
+        n_obs = self.n_agents * self.obs_dim
+        values = np.zeros(n_obs + (self.state_dim if self._has_state else 0), dtype=np.float32)
+        obs_array = values[:n_obs].reshape(self.n_agents, self.obs_dim)
         get = obs.get
+        check = self.check_outputs
         for agent, key, direct, flatten in obs_fills:
             x = get(agent, _MISSING)
             if x is not _MISSING:
+                if check and direct and (problem := self._bad_obs(x, obs_array[key].size)):
+                    raise self._fail(agent, problem)
                 if direct:
                     try:
                         obs_array[key] = x
                         continue
                     except Exception:  # e.g. a (size, 1) array: flatten it as below
                         pass
-                obs_array[key] = flatten(x)
+                try:
+                    obs_array[key] = flatten(x)
+                except Exception as err:
+                    if not check:
+                        raise
+                    raise self._fail(agent, f"observation {describe(x)} does not fit its space: {err}") from None
         if self._has_state:
-            state = np.asarray(self.env.state(), dtype=np.float32)
-            if state.ndim != 1:
-                state = state.reshape(-1)
+            raw_state = self.env.state()
+            if np.size(raw_state) != self.state_dim:
+                raise self._fail(None, f"state has {np.size(raw_state)} values, expected {self.state_dim}")
+            state = values[n_obs:]
+            try:
+                state[:] = np.ravel(raw_state)
+            except (TypeError, ValueError):
+                raise self._fail(None, f"state {describe(raw_state)} is not an array of real numbers") from None
         else:
             state = obs_array.reshape(-1)
+        if check and not np.isfinite(values).all():
+            bad_rows = np.flatnonzero(~np.isfinite(obs_array).all(1))
+            if len(bad_rows):
+                i = int(bad_rows[0])
+                raise self._fail(self.agents[i], f"observation contains NaN or inf: {describe(obs_array[i])}")
+            raise self._fail(None, f"state contains NaN or inf: {describe(state)}")
         out = {"obs": obs_array, "state": state, "alive": self._alive.copy()}
         if self.discrete:
             # Dead agents: only the no-op; live ones: their mask from the infos (zero-padded), else
@@ -212,7 +272,10 @@ class ArrayEnv(gymnasium.Env):
                 agent_mask = infos.get(agent, _NO_INFO).get("action_mask")
                 if agent_mask is None:
                     mask[i] = default
-                elif len(agent_mask) == n_actions:  # the whole row: same as zeroing it, then filling
+                    continue
+                if check:
+                    self._check_mask(i, agent, agent_mask)
+                if len(agent_mask) == n_actions:  # the whole row: same as zeroing it, then filling
                     mask[i] = agent_mask
                 else:
                     mask[i] = 0.0
@@ -221,6 +284,13 @@ class ArrayEnv(gymnasium.Env):
             self._mask = self._default_mask if self._pass_masked else mask
             self._mask_flat = self._mask.reshape(-1)  # a view: validation sees the array the caller got
         return out
+
+    def _check_mask(self, i: int, agent: str, agent_mask: Any) -> None:
+        shape, n = np.shape(agent_mask), int(self._n_actions[i])
+        if len(shape) != 1 or shape[0] > n:  # a shorter mask is padded: the missing actions are not allowed
+            raise self._fail(agent, f"action mask has shape {shape}, expected ({n},): one entry per action")
+        if not np.any(agent_mask):
+            raise self._fail(agent, "action mask allows no action")
 
     def _agent_actions(self, action: np.ndarray) -> dict[str, Any]:
         """Validate the array action and split it into the live agents' actions."""

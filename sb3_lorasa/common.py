@@ -7,6 +7,8 @@ evaluation and GIF capture.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import importlib.metadata
 import json
 import math
@@ -19,7 +21,8 @@ import signal
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable
+import traceback
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +44,15 @@ class ConfigError(ValueError):
     """A bad flag, env name or checkpoint: the scripts print it as one line and exit."""
 
 
+class RunWriteError(RuntimeError):
+    """The run folder could not be written (a full disk, a read-only or unwritable folder); what was
+    saved before is intact."""
+
+
+class WorkerDied(RuntimeError):
+    """A `--vec-env subproc` worker process died."""
+
+
 # ----------------------------------------------------------------------------------------------
 # Environments
 # ----------------------------------------------------------------------------------------------
@@ -49,7 +61,7 @@ def make_array_env(env_id: str, render_mode: str | None = None) -> envs.ArrayEnv
     kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
     if envs.is_mamujoco(env_id):
         kwargs["agent_id"] = False
-    return envs.ArrayEnv(envs.make_env(env_id, **kwargs))
+    return envs.ArrayEnv(envs.make_env(env_id, **kwargs), name=env_id)
 
 
 VEC_ENV_KINDS = ("auto", "numba", "dummy", "subproc")
@@ -77,9 +89,46 @@ def make_vec_env(
         if kind == "numba":
             raise ConfigError(f"--vec-env numba needs a combat map, and {env_id!r} is not one: use auto or dummy")
     fns = env_fns or [lambda: make_array_env(env_id) for _ in range(num_envs)]
-    vec_env = SubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
+    vec_env = WatchedSubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
     vec_env.seed(seed)
     return vec_env
+
+
+class WatchedSubprocVecEnv(SubprocVecEnv):
+    """SB3's SubprocVecEnv that names a dead worker: a worker killed (SIGKILL, out of memory) closes
+    its pipe, so the next send or receive fails at once, and that becomes a one-line `WorkerDied`."""
+
+    def _died(self, doing: str) -> WorkerDied:
+        dead = []
+        for i, process in enumerate(self.processes):
+            process.join(timeout=1.0)  # a worker whose pipe closed exits within moments
+            if process.exitcode is not None:
+                code = process.exitcode
+                how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+                dead.append(f"worker {i} (pid {process.pid}, {how})")
+        self.closed = True  # nothing left to close cleanly
+        for process in self.processes:
+            if process.is_alive():
+                process.terminate()
+        return WorkerDied(f"--vec-env subproc: {', '.join(dead) or 'a worker'} died while {doing}")
+
+    def step_async(self, actions: np.ndarray) -> None:
+        try:
+            super().step_async(actions)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise self._died("stepping the envs") from None
+
+    def step_wait(self) -> Any:
+        try:
+            return super().step_wait()
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise self._died("stepping the envs") from None
+
+    def reset(self) -> Any:
+        try:
+            return super().reset()
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise self._died("resetting the envs") from None
 
 
 def _combat_env(env_id: str) -> Any | None:
@@ -326,7 +375,8 @@ def write_metadata(run_dir: Path, metadata: dict, resumed_at: int | None = None)
     """`run_dir/metadata.json`; a resumed run adds `metadata_resumed_at_<step>.json` beside it."""
     name = METADATA_FILE if resumed_at is None else f"metadata_resumed_at_{resumed_at}.json"
     path = run_dir / name
-    _atomic_write_text(path, json.dumps(metadata, indent=2, default=str) + "\n")
+    with writing("the run's metadata", run_dir):
+        _atomic_write_text(path, json.dumps(metadata, indent=2, default=str) + "\n")
     return path
 
 
@@ -369,9 +419,47 @@ def set_rng_state(state: dict) -> None:
 
 def _atomic_write_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _free_bytes(path: Path) -> int:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return 1 << 62
+
+
+def write_problem(err: BaseException, path: Path) -> str:
+    """Why writing under `path` failed, in a few words. torch.save reports a full disk as a
+    RuntimeError ("unexpected pos ..."), so a failure with under 1 MB free reads as one too."""
+    code = getattr(err, "errno", None)
+    if code == errno.ENOSPC or (code is None and _free_bytes(path) < 1 << 20):
+        return "no space left on device"
+    if code == errno.EROFS:
+        return "read-only file system"
+    if code in (errno.EACCES, errno.EPERM):
+        return "permission denied"
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
+
+
+@contextlib.contextmanager
+def writing(what: str, path: Path) -> Iterator[None]:
+    """`with writing("the run's logs", run_dir): ...` turns a failed write into a one-line `RunWriteError`."""
+    try:
+        yield
+    except RunWriteError:
+        raise
+    except (OSError, RuntimeError) as err:
+        raise RunWriteError(f"{write_problem(err, path)} while writing {what} in {path}") from None
 
 
 def save_checkpoint(
@@ -386,26 +474,33 @@ def save_checkpoint(
     complete folder, so a kill at any point leaves a checkpoint to resume from.
     """
     root = run_dir / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:012d}"
-    tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp_"))
-    torch.save(backbone, tmp / BACKBONE_FILE)
-    if adapters:
-        torch.save(adapters, tmp / ADAPTERS_FILE)
-    if env_state is not None:
-        import cloudpickle  # env objects hold closures that plain pickle refuses
+    tmp = None
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp_"))
+        torch.save(backbone, tmp / BACKBONE_FILE)
+        if adapters:
+            torch.save(adapters, tmp / ADAPTERS_FILE)
+        if env_state is not None:
+            import cloudpickle  # env objects hold closures that plain pickle refuses
 
-        with open(tmp / ENVS_FILE, "wb") as f:
-            cloudpickle.dump(env_state, f)
-    if final.exists():  # the same step saved again: `latest` names the complete new copy meanwhile
-        _atomic_write_text(root / LATEST_FILE, tmp.name)
-        shutil.rmtree(final)
-        shutil.copytree(tmp, final)
-        _atomic_write_text(root / LATEST_FILE, final.name)
-        shutil.rmtree(tmp)
-    else:
-        os.replace(tmp, final)
-        _atomic_write_text(root / LATEST_FILE, final.name)
+            with open(tmp / ENVS_FILE, "wb") as f:
+                cloudpickle.dump(env_state, f)
+        if final.exists():  # the same step saved again: `latest` names the complete new copy meanwhile
+            _atomic_write_text(root / LATEST_FILE, tmp.name)
+            shutil.rmtree(final)
+            shutil.copytree(tmp, final)
+            _atomic_write_text(root / LATEST_FILE, final.name)
+            shutil.rmtree(tmp)
+        else:
+            os.replace(tmp, final)
+            _atomic_write_text(root / LATEST_FILE, final.name)
+    except (OSError, RuntimeError) as err:  # a full disk, a read-only folder: keep what `latest` names
+        latest = root / LATEST_FILE
+        if tmp is not None and not (latest.exists() and latest.read_text().strip() == tmp.name):
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise RunWriteError(f"{write_problem(err, root)} while writing checkpoint {final}") from None
     older = sorted(p for p in root.glob("step_*") if p != final)
     for old in [*older[: max(len(older) - (keep - 1), 0)], *root.glob(".tmp_*")]:  # .tmp_*: saves cut short
         shutil.rmtree(old, ignore_errors=True)
@@ -489,9 +584,22 @@ def check_compatible(meta: dict, expected: dict, what: str) -> None:
             raise ConfigError(f"{what} does not match: {key} is {meta[key]!r} in the checkpoint, {value!r} here")
 
 
+def stop_hint(run_dir: Path, script: str) -> str:
+    """What a stopped run tells its user last: its last complete checkpoint and how to resume."""
+    try:
+        folder = find_checkpoint(run_dir)
+    except ConfigError:
+        return f"stopped before the first checkpoint of {run_dir}: nothing to resume, start the run again"
+    return f"the last complete checkpoint is {folder}; resume with: python {script} --resume {run_dir}"
+
+
 class GracefulInterrupt:
     """Within `with`: the first Ctrl-C sets `requested` (the loop saves and stops at the end of the
-    iteration); a second Ctrl-C raises KeyboardInterrupt at once."""
+    iteration); a second Ctrl-C raises KeyboardInterrupt at once. An error that stops the loop
+    leaves with `stop_hint` set (see `run_cli`), when the `with` was given the run folder."""
+
+    def __init__(self, run_dir: Path | None = None, script: str = "") -> None:
+        self.run_dir, self.script = run_dir, script
 
     def __enter__(self) -> GracefulInterrupt:
         self.requested = False
@@ -503,8 +611,26 @@ class GracefulInterrupt:
         signal.signal(signal.SIGINT, signal.default_int_handler)
         print("\nCtrl-C: saving a checkpoint after this iteration (Ctrl-C again to quit at once)", flush=True)
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None:
         signal.signal(signal.SIGINT, self.previous)
+        if isinstance(exc, Exception) and self.run_dir is not None:
+            exc.stop_hint = stop_hint(self.run_dir, self.script)
+
+
+def run_cli(main: Callable[[Any], Any], args: Any, one_line: tuple[type[BaseException], ...] = ()) -> None:
+    """Run a script's `main(args)` from the command line. `ConfigError`, `RunWriteError`, `WorkerDied`,
+    `envs.EnvOutputError` and the `one_line` types end it in one `error:` line; anything else (a user
+    env raising, say) with its traceback. Either way the last line says where to resume from."""
+    try:
+        main(args)
+    except (ConfigError, RunWriteError, WorkerDied, envs.EnvOutputError, *one_line) as err:
+        hint = getattr(err, "stop_hint", None)
+        sys.exit(f"error: {err}" + (f"\n{hint}" if hint else ""))
+    except Exception as err:
+        traceback.print_exc()
+        if hint := getattr(err, "stop_hint", None):
+            print(hint, file=sys.stderr)
+        sys.exit(1)
 
 
 # ----------------------------------------------------------------------------------------------
