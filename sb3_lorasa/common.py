@@ -498,8 +498,10 @@ def save_checkpoint(
             _atomic_write_text(root / LATEST_FILE, final.name)
     except (OSError, RuntimeError) as err:  # a full disk, a read-only folder: keep what `latest` names
         latest = root / LATEST_FILE
-        if tmp is not None and not (latest.exists() and latest.read_text().strip() == tmp.name):
-            shutil.rmtree(tmp, ignore_errors=True)
+        named = latest.read_text().strip() if latest.exists() else None
+        for folder in (tmp, final):  # whatever this save left that `latest` does not name
+            if folder is not None and folder.name != named:
+                shutil.rmtree(folder, ignore_errors=True)
         raise RunWriteError(f"{write_problem(err, root)} while writing checkpoint {final}") from None
     older = sorted(p for p in root.glob("step_*") if p != final)
     for old in [*older[: max(len(older) - (keep - 1), 0)], *root.glob(".tmp_*")]:  # .tmp_*: saves cut short

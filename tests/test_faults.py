@@ -4,6 +4,7 @@ last complete checkpoint and the `--resume` command, and every file written befo
 intact and resumable."""
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -119,26 +120,30 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(mount)], capture_output=True)
 
 
+def resume(run_dir: Path, total: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "algos" / "mappo_lora.py"), "--resume", str(run_dir),
+                           "--total-timesteps", str(total), "--no-progress-bar"], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT / "tests")})
+
+
 def test_a_full_disk_is_one_line_and_keeps_the_last_checkpoint(tmp_path, small_disk):
     run_dir = small_disk / "run"
-    done = train(tmp_path, "faulty_envs:none", "--total-timesteps", "1000000", runs=small_disk)
+    assert train(tmp_path, "faulty_envs:none", "--total-timesteps", "100", runs=small_disk).returncode == 0
+    files, names = checkpoint_files(run_dir), sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    filler = small_disk / "filler"  # leave 100 KB: too little for the next checkpoint
+    filler.write_bytes(b"\0" * (shutil.disk_usage(small_disk).free - 100_000))
+    done = resume(run_dir, 200)
     assert done.returncode == 1
     error, hint = last_lines(done)
-    assert error.startswith("error: no space left on device while writing "), done.stderr[-2000:]
+    assert error.startswith(f"error: no space left on device while writing checkpoint {run_dir}"), done.stderr[-2000:]
     assert hint == resume_hint(run_dir)
-    kept = load_checkpoint(run_dir, env_state=True)  # `latest` names a complete checkpoint
-    assert kept[0]["global_step"] > 0
-    assert not list((run_dir / "checkpoints").glob(".tmp_*"))  # no partial folder is left
-    files = checkpoint_files(run_dir)
+    assert checkpoint_files(run_dir) == files  # `latest` and the checkpoint it names are untouched
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == names  # no partial folder left
 
-    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
-    assert checkpoint_files(run_dir) == files
-    total = str(kept[0]["global_step"] + 100)
-    resumed = subprocess.run([sys.executable, str(ROOT / "algos" / "mappo_lora.py"), "--resume", str(run_dir),
-                              "--total-timesteps", total, "--no-progress-bar"], capture_output=True, text=True,
-                             timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT / "tests")})
+    filler.unlink()
+    resumed = resume(run_dir, 200)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert load_checkpoint(run_dir)[0]["global_step"] >= int(total)
+    assert load_checkpoint(run_dir)[0]["global_step"] == 200
 
 
 def test_a_read_only_run_folder_is_one_line_and_keeps_the_checkpoint(tmp_path, small_disk):
@@ -146,9 +151,7 @@ def test_a_read_only_run_folder_is_one_line_and_keeps_the_checkpoint(tmp_path, s
     assert train(tmp_path, "faulty_envs:none", "--total-timesteps", "100", runs=small_disk).returncode == 0
     files = checkpoint_files(run_dir)
     subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
-    done = subprocess.run([sys.executable, str(ROOT / "algos" / "mappo_lora.py"), "--resume", str(run_dir),
-                           "--total-timesteps", "200", "--no-progress-bar"], capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT / "tests")})
+    done = resume(run_dir, 200)
     assert done.returncode == 1
     assert last_lines(done, 1) == [f"error: read-only file system while writing the run's metadata in {run_dir}"]
     subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], check=True)

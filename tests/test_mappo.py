@@ -164,7 +164,8 @@ def test_cli_prints_one_line_errors(tmp_path):
 
 
 def nan_reward_env():
-    """A combat env whose rewards turn NaN after 300 steps (for the NaN-loss test)."""
+    """A combat env whose rewards turn huge after 300 steps: finite, so the env checks pass them, but
+    their squares overflow the value normaliser, and the losses turn NaN (for the NaN-loss test)."""
     from envs.combat import combat_env
 
     env = combat_env("3m")
@@ -175,7 +176,7 @@ def nan_reward_env():
         obs, rewards, terms, truncs, infos = step(actions)
         calls[0] += 1
         if calls[0] > 300 // 4:  # each of the 4 vec envs steps its own copy
-            rewards = {agent: float("nan") for agent in rewards}
+            rewards = {agent: 1e38 for agent in rewards}
         return obs, rewards, terms, truncs, infos
 
     env.step = poisoned
