@@ -39,9 +39,12 @@ Implementation details (the numbers mark the code below):
      normalised returns; separate Adam optimisers and separate grad-norm clipping for actor/critic.
  [9] LoRASA switch: at `switch_step` (with `auto`: after the eval where sb3_lorasa/switch.py's
      rule fires) the actor backbone is frozen and per-agent adapters are added
-     (B = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
+     (B A = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
      trains only the adapters, while the critic and the value normaliser carry on. Each agent's
      adapters get gradients only from that agent's samples, because the agent axis is kept.
+     `--lora-init authors` and `--lora-full-rank narrow` give the authors' phase 2, which MAPPO
+     uses on MaMuJoCo by default (docs/phase2.md); they have not been measured with A2PO, so
+     A2PO keeps the loralib init (A random, B = 0, rank-r products) by default.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with any --vec-env but subproc) the envs themselves,

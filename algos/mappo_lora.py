@@ -35,9 +35,15 @@ Implementation details (the numbers mark the code below):
      normalised returns; separate Adam optimisers and separate grad-norm clipping for actor/critic.
  [9] LoRASA switch: at `switch_step` (with `auto`: after the eval where sb3_lorasa/switch.py's
      rule fires) the actor backbone is frozen and per-agent adapters are added
-     (B = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
+     (B A = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
      trains only the adapters, while the critic and the value normaliser carry on. Each agent's
      adapters get gradients only from that agent's samples, because the agent axis is kept.
+     On MaMuJoCo the adapters follow the authors' code: A = 0 and B ~ U(+-1/sqrt(r))
+     (`--lora-init authors`), and the narrow layers (the std parameter, the mean head) train a
+     full-rank zero-initialised delta with scaling 1 (`--lora-full-rank narrow`); the loralib
+     choice (A random, B = 0, rank-r products everywhere) let the std adapter collapse the entropy
+     (measured in MAMUJOCO_DEFAULTS, docs/phase2.md). Combat maps keep the loralib init.
+     The logs show each agent's entropy and std and each layer's adapter norm.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with any --vec-env but subproc) the envs themselves,
@@ -52,7 +58,8 @@ Implementation details (the numbers mark the code below):
 Where the MaMuJoCo path still differs from the paper's code (ZBN111/ICML2025_LoRASA, its MuJoCo
 configs), on purpose or untested; none of these was changed without a measurement:
  - PPO ratio: one ratio per agent from the log-prob summed over action dims (PPO, CleanRL, SB3);
-   theirs clips a ratio per action dim and sums the clipped terms, which allows larger steps.
+   theirs clips a ratio per action dim and sums the clipped terms, which allows larger steps
+   (`--ratio per-dim`, in both phases; measured in phase 2 only, docs/phase2.md).
  - Rollout: 8 envs x 250 steps = 2000 env steps per update (theirs 16 x 250; Ant 25 x 160), the
    paper's 5 epochs (Ant 8, from the paper's appendix; their configs use 5 / 3 / 3 epochs on
    HalfCheetah / Walker / Ant), and 4 minibatches per epoch where they use 1 (measured: see
@@ -66,7 +73,8 @@ configs), on purpose or untested; none of these was changed without a measuremen
    (theirs one exponential average per agent, updated every minibatch); time limits bootstrap
    gamma * V(final state) (theirs zero the advantage of the truncated step).
  - Phase 2 trains all adapters with one Adam optimiser and carries the critic, its optimiser and
-   the value normaliser over from phase 1 (theirs restart them in a new run).
+   the value normaliser over from phase 1 (theirs restart them in a new run). Its learning rate is
+   3e-4 (`--lora-learning-rate`; theirs is the PS rate, 5e-4 on SMAC: `--lora-learning-rate None`).
 """
 
 from __future__ import annotations
@@ -178,13 +186,13 @@ class Args:
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
     lora_learning_rate: float | None = 3e-4
     """Adam learning rate of the adapters in phase 2 (None: the PS learning rate, as the authors' code)"""
-    lora_init: Literal["peft", "authors"] = "peft"
+    lora_init: Literal["peft", "authors"] | None = None
     """adapter init, both B A = 0: peft: A ~ U(+-1/sqrt(in)), B = 0 (loralib / PEFT); authors: A = 0,
-    B ~ U(+-1/sqrt(rank)) (the paper's code)"""
-    lora_full_rank: Literal["none", "std", "narrow"] = "none"
+    B ~ U(+-1/sqrt(rank)) (the paper's code). Default: authors on MaMuJoCo, peft on combat maps [9]"""
+    lora_full_rank: Literal["none", "std", "narrow"] | None = None
     """where a full-rank, zero-initialised delta (scaling 1) replaces the rank-r product: none; std: the
     std parameter only; narrow: every layer with rank >= min(in, out), as the authors' code (the std
-    and a MaMuJoCo mean head)"""
+    and a MaMuJoCo mean head). Default: narrow on MaMuJoCo, none on combat maps [9]"""
     switch_step: int | Literal["auto"] | None = None
     """env step at which PS pretraining stops and adapter fine-tuning starts (default: the paper's
     switch point as a fraction of its budget, times --total-timesteps, but at least 30%); auto:
@@ -237,6 +245,14 @@ class Args:
 # Measured side by side at the default 1M steps (MAPPO PS, greedy eval, seeds 1 / 2): halfcheetah2x3
 # 4371 / 4669 with 4 minibatches, 1585 / 1358 with 1; walker3x2 1096 / 957 vs 449 / 492 (KL per
 # update 0.010 vs 0.005; 1.2x the time per env step). Ant and Humanoid were not compared.
+# Phase 2 on MaMuJoCo: the authors' init and full-rank deltas on the narrow layers (the std and the
+# mean head), measured side by side at the default 1M steps from shared PS checkpoints at 300k
+# (`python benchmarks/reproduce.py --grid phase2`, docs/phase2.md; score = mean of the last 4 evals).
+# Before (peft, none) the entropy fell from 0.9 to -2.7 .. -4.4 on halfcheetah2x3 (PS continued:
+# 0.08 .. 0.42); with them it stays at PS's level (0.23 .. 0.45). Scores, seeds 1 / 2 / 3:
+# walker3x2 (seeds 1 / 2) PS continued 1685 / 741, before 836 / 724, now 1849 / 1325: twice the old
+# phase 2, and above PS; halfcheetah2x3 (seeds 1 / 2 / 3) PS continued 4130 / 3364 / 3877, before
+# 4007 / 2777 / 3828, now 3911 / 2499 / 3665: 2-10% below the old phase 2 on every seed.
 MAMUJOCO_DEFAULTS = dict(
     total_timesteps=1_000_000,
     num_steps=250,
@@ -245,6 +261,8 @@ MAMUJOCO_DEFAULTS = dict(
     gae_lambda=0.93,
     update_epochs=5,
     ent_coef=0.0,
+    lora_init="authors",
+    lora_full_rank="narrow",
 )
 # Combat maps: 1 minibatch, measured side by side at the default 500k steps (MAPPO PS, greedy eval
 # over 32 episodes, seeds 1 / 2, final win rate and mean over the 10 evals): 3m 1.00 / 0.88 and
@@ -257,6 +275,8 @@ MAMUJOCO_DEFAULTS = dict(
 # 3547 / 4414 SPS, 2 alternating rounds at load 3) and end 3m at 1.00 / 1.00, but learn 2s3z later
 # per env step: 0.25 / 0.66 at 200k and 1.0 from 350-400k, against 1.00 / 0.91 and 1.0 from 200-250k
 # with 8 envs (32 envs with 1 minibatch: 3m 0.50 / 0.97 at 500k). So --num-envs stays 8.
+# Phase 2 on combat maps keeps the loralib init: the 3s5z ablation ran at 300k steps, not the
+# default 500k (docs/phase2.md), and no layer is narrow at rank 8 there (9+ actions).
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,
@@ -265,6 +285,8 @@ COMBAT_DEFAULTS = dict(
     gae_lambda=0.95,
     update_epochs=5,
     ent_coef=0.01,
+    lora_init="peft",
+    lora_full_rank="none",
 )
 ENV_DEFAULTS = {
     "ant4x2": dict(update_epochs=8),
@@ -410,7 +432,8 @@ def main(args: Args) -> Path:
     resumed = None
     if args.resume:
         resumed = load_checkpoint(args.resume, env_state=True)  # [11] the only reader of the pickled envs
-        saved = Args(**resumed[0]["args"])
+        # runs saved before the phase-2 options existed ran the loralib init and rank-r products
+        saved = Args(**{"lora_init": "peft", "lora_full_rank": "none", **resumed[0]["args"]})
         args = replace(
             saved,
             resume=args.resume,

@@ -14,6 +14,7 @@ def smoke_grid(tmp_path_factory) -> tuple[Path, Path]:
     pytest.importorskip("submitit")
     root = tmp_path_factory.mktemp("smoke")
     runs, out = root / "runs", root / "out"
-    done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(out), "--policy-episodes", "1")
+    done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--out", str(out), "--policy-episodes", "1",
+                         timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return runs, out

@@ -55,10 +55,11 @@ def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
     assert [int(float(r["phase"])) for r in rows] == [1, 1, 2, 2]
     assert last(rows, "lora/switch_max_output_diff") < 1e-5
     spec, args = _spec_and_args(env, "ps")
+    # The default phase 2: on MaMuJoCo the narrow layers (std, 3-action mean head) hold full-rank deltas
+    full = {"head.mean", "head.std_logit"} if env == MUJOCO else set()
     n_extra = spec.n_agents * sum(
-        8 * (layer.in_features + layer.out_features)
-        for layer in mappo.make_actor(spec, args, "cpu").modules()
-        if hasattr(layer, "lora_rank")
+        layer.in_features * layer.out_features if name in full else 8 * (layer.in_features + layer.out_features)
+        for name, layer in agent_layers(mappo.make_actor(spec, args, "cpu")).items()
     )
     assert last(rows, "params/actor_trainable") == n_extra
 
@@ -74,15 +75,20 @@ def test_lora_switch_keeps_policy_and_trains_only_adapters(tmp_path, env):
     adaptable = set(agent_layers(mappo.make_actor(spec, args, "cpu")))
     assert set(adapters) == adaptable  # every layer: MaMuJoCo's head is head.mean and head.std_logit
     assert ("head.std_logit" in adaptable) == (env == MUJOCO)
-    assert all(entry["lora_B"].abs().max() > 0 for entry in adapters.values())
-    for entry in adapters.values():
-        assert set(entry) == {"lora_A", "lora_B", "alpha"}  # the adapter file holds only adapters
+    for name, entry in adapters.items():  # the adapter file holds only adapters, and they trained
+        if name in full:
+            assert set(entry) == {"delta"} and entry["delta"].abs().max() > 0
+        else:
+            assert set(entry) == {"lora_A", "lora_B", "alpha"} and (entry["lora_B"] @ entry["lora_A"]).abs().max() > 0
 
 
 AUTHORS_PHASE2 = dict(lora_init="authors", lora_full_rank="narrow", ratio="per-dim")
 
 
-@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", {}), ("walker3x2", AUTHORS_PHASE2)])
+LORALIB_PHASE2 = dict(lora_init="peft", lora_full_rank="none")
+
+
+@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", LORALIB_PHASE2), ("walker3x2", AUTHORS_PHASE2)])
 def test_resume_equals_straight_run(tmp_path, env, options):
     """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half).
     On MaMuJoCo the envs are restored mid-episode from envs.pkl. With the authors' phase 2 the
@@ -99,7 +105,7 @@ def test_resume_equals_straight_run(tmp_path, env, options):
         for key, value in a[part].items():
             assert torch.equal(value, b[part][key]), (part, key)
     if env != COMBAT:  # walker's 3 actions < rank 4: the mean head is a narrow layer
-        assert ("delta" in a_adapters["head.mean"]) == bool(options)
+        assert ("delta" in a_adapters["head.mean"]) == (options is AUTHORS_PHASE2)
     for layer, entry in a_adapters.items():
         assert entry.keys() == b_adapters[layer].keys()
         for key, value in entry.items():

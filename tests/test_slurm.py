@@ -102,11 +102,12 @@ def test_killed_and_cancelled_jobs_are_reported_and_a_rerun_submits_only_them(cl
     finished = runs / "3m__mappo__ps__1__8k"
     assert (finished / "marl_eval.json").exists()
     kept = {p: p.stat().st_mtime for p in finished.rglob("*")}
+    results = set((runs / "submitit").glob("*_result.pkl"))  # a cancelled job may leave one too
 
     again = reproduce_cli(*small_grid(runs, "1 2 3", 8000), timeout=300)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime for p in finished.rglob("*")} == kept  # the finished cell was not run again
-    assert len(list((runs / "submitit").glob("*_result.pkl"))) == 3  # 1, then the 2 missing cells
+    assert len(set((runs / "submitit").glob("*_result.pkl")) - results) == 2  # the 2 missing cells, no more
     for seed in (2, 3):
         assert (runs / f"3m__mappo__ps__{seed}__8k" / "marl_eval.json").exists()
 
