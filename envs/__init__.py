@@ -84,4 +84,6 @@ def make_env(name: str, **kwargs: Any) -> ParallelEnv:
     )
 
 
-__all__ = ["ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco", "MAMUJOCO_SCENARIOS", "COMBAT_MAPS"]
+__all__ = [
+    "ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco", "MAMUJOCO_SCENARIOS", "COMBAT_MAPS",
+]

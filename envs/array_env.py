@@ -203,7 +203,8 @@ class ArrayEnv(gymnasium.Env):
             if agent not in obs and not (terminations.get(agent) or truncations.get(agent)):
                 raise self._fail(agent, "vanished from the observations without terminating or truncating")
             if agent not in terminations or agent not in truncations:
-                flags = [name for name, d in (("terminated", terminations), ("truncated", truncations)) if agent not in d]
+                reported = (("terminated", terminations), ("truncated", truncations))
+                flags = [name for name, d in reported if agent not in d]
                 raise self._fail(agent, f"no {' and no '.join(flags)} flag for an agent that acted")
         if not math.isfinite(sum(rewards.values())):
             agent, value = next((a, r) for a, r in rewards.items() if not math.isfinite(r))
