@@ -422,16 +422,16 @@ def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path,
         by_method = agg[key]
         have = [(x, n) for x, n in zip(xs, names, strict=True) if n in by_method]
         pts = np.array([by_method[n]["iqm"] for _, n in have])
-        pos = [x for x, _ in have] if all(isinstance(x, (int, float)) for x, _ in have) else list(range(len(have)))
-        ax.errorbar(pos, pts[:, 0], yerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o-", capsize=3,
-                    label="PS+LoRA")
+        numeric = all(isinstance(x, (int, float)) for x, _ in have)
+        pos = [x for x, _ in have] if numeric else list(range(len(have)))
+        ax.errorbar(pos, pts[:, 0], yerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o-" if numeric else "o",
+                    capsize=3, label="PS+LoRA")
         if "ps" in by_method:
             ps = by_method["ps"]["iqm"]
             ax.axhline(ps[0], color="grey", label="PS")
             ax.axhspan(ps[1], ps[2], color="grey", alpha=0.15)
         if log_x:
             ax.set_xscale("log", base=2)
-        numeric = all(isinstance(x, (int, float)) for x, _ in have)
         ax.set_xticks(pos, [str(x) for x, _ in have], **({} if numeric else {"rotation": 30, "ha": "right"}))
         ax.set(title=f"{key[1]} ({key[0]})", xlabel=label, ylabel="IQM score (95% CI)")
         ax.grid(alpha=0.3)
