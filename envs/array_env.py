@@ -57,8 +57,8 @@ class ArrayEnv(gymnasium.Env):
     is legal or where the env replaces illegal ones.
     Every reset() and step() returns fresh arrays, so callers (vec envs, replay buffers) may keep them.
 
-    The env's outputs are checked at this boundary (`check_outputs`, on by default; about 1-2% of a
-    MaMuJoCo step, benchmarks/env_speed.py): each live agent's observation has its space's size,
+    The env's outputs are checked at this boundary (`check_outputs`, on by default; about 3 us, 4-6% of a
+    MaMuJoCo ArrayEnv step, benchmarks/env_speed.py): each live agent's observation has its space's size,
     real numbers and no NaN/inf; so has the state; rewards are finite; every live agent has its
     terminated and truncated flags and does not vanish from the observations without one; an action
     mask has at most the agent's number of actions (a shorter one is zero-padded) and allows one. A failure raises
