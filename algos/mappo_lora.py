@@ -249,7 +249,7 @@ class Args:
 # mean head), measured side by side at the default 1M steps from shared PS checkpoints at 300k
 # (`python benchmarks/reproduce.py --grid phase2`, docs/phase2.md; score = mean of the last 4 evals).
 # Before (peft, none) the entropy fell from 0.9 to -2.7 .. -4.4 on halfcheetah2x3 (PS continued:
-# 0.08 .. 0.42); with them it stays at PS's level (0.23 .. 0.45). Scores, seeds 1 / 2 / 3:
+# 0.08 .. 0.42); with them it stays at PS's level (0.23 .. 0.45). Scores:
 # walker3x2 (seeds 1 / 2) PS continued 1685 / 741, before 836 / 724, now 1849 / 1325: twice the old
 # phase 2, and above PS; halfcheetah2x3 (seeds 1 / 2 / 3) PS continued 4130 / 3364 / 3877, before
 # 4007 / 2777 / 3828, now 3911 / 2499 / 3665: 2-10% below the old phase 2 on every seed.
