@@ -112,8 +112,12 @@ PHASE2 = {"today's": "lora-today", "A = 0 init": "lora-authors-init", "full-rank
 
 
 def phase2_flags(options: dict[str, str]) -> tuple[str, ...]:
+    """Today's options with `options` over them, as script flags; `--ratio joint` is left out, as it is
+    the default and A2PO has no `--ratio`, so the rows other than per-dim also run with A2PO."""
     flags = {**PHASE2_TODAY, **options}
-    return tuple(x for item in flags.items() for x in item if not (item[0] == "--ratio" and item[1] == "joint"))
+    if flags["--ratio"] == "joint":
+        del flags["--ratio"]
+    return tuple(x for item in flags.items() for x in item)
 
 
 ALL_METHODS: dict[str, Method] = {
@@ -336,8 +340,8 @@ class SubmititLauncher(Launcher):
         return super().succeeded(job)
 
     def describe(self, job) -> str:
-        state = self.states.get(job.job_id, "")
-        return f"; Slurm job {job.job_id} {state}, job log {job.paths.stderr}".replace("  ", " ")
+        state = self.states.get(job.job_id)
+        return f"; Slurm job {job.job_id}{' ' + state if state else ''}, job log {job.paths.stderr}"
 
 
 def parse_sacct(out: str) -> dict[str, str]:

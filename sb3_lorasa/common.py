@@ -112,23 +112,24 @@ class WatchedSubprocVecEnv(SubprocVecEnv):
                 process.terminate()
         return WorkerDied(f"--vec-env subproc: {', '.join(dead) or 'a worker'} died while {doing}")
 
-    def step_async(self, actions: np.ndarray) -> None:
+    @contextlib.contextmanager
+    def _watched(self, doing: str) -> Iterator[None]:
         try:
-            super().step_async(actions)
+            yield
         except (BrokenPipeError, ConnectionResetError, EOFError):
-            raise self._died("stepping the envs") from None
+            raise self._died(doing) from None
+
+    def step_async(self, actions: np.ndarray) -> None:
+        with self._watched("stepping the envs"):
+            super().step_async(actions)
 
     def step_wait(self) -> Any:
-        try:
+        with self._watched("stepping the envs"):
             return super().step_wait()
-        except (BrokenPipeError, ConnectionResetError, EOFError):
-            raise self._died("stepping the envs") from None
 
     def reset(self) -> Any:
-        try:
+        with self._watched("resetting the envs"):
             return super().reset()
-        except (BrokenPipeError, ConnectionResetError, EOFError):
-            raise self._died("resetting the envs") from None
 
 
 def _combat_env(env_id: str) -> Any | None:
