@@ -42,7 +42,7 @@ Implementation details (the numbers mark the code below):
      (`--lora-init authors`), and the narrow layers (the std parameter, the mean head) train a
      full-rank zero-initialised delta with scaling 1 (`--lora-full-rank narrow`); the loralib
      choice (A random, B = 0, rank-r products everywhere) let the std adapter collapse the entropy
-     (measured in MAMUJOCO_DEFAULTS, docs/phase2.md). Combat maps keep the loralib init.
+     (measured in MAMUJOCO_DEFAULTS, docs/phase2.md). The adapters' learning rate is the PS one.
      The logs show each agent's entropy and std and each layer's adapter norm.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
@@ -184,11 +184,12 @@ class Args:
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
-    lora_learning_rate: float | None = 3e-4
-    """Adam learning rate of the adapters in phase 2 (None: the PS learning rate, as the authors' code)"""
+    lora_learning_rate: float | None = None
+    """Adam learning rate of the adapters in phase 2 (default None: the PS learning rate, as the authors'
+    code: 3e-4 on MaMuJoCo, 5e-4 on combat maps)"""
     lora_init: Literal["peft", "authors"] | None = None
     """adapter init, both B A = 0: peft: A ~ U(+-1/sqrt(in)), B = 0 (loralib / PEFT); authors: A = 0,
-    B ~ U(+-1/sqrt(rank)) (the paper's code). Default: authors on MaMuJoCo, peft on combat maps [9]"""
+    B ~ U(+-1/sqrt(rank)) (the paper's code; the default) [9]"""
     lora_full_rank: Literal["none", "std", "narrow"] | None = None
     """where a full-rank, zero-initialised delta (scaling 1) replaces the rank-r product: none; std: the
     std parameter only; narrow: every layer with rank >= min(in, out), as the authors' code (the std
@@ -275,8 +276,12 @@ MAMUJOCO_DEFAULTS = dict(
 # 3547 / 4414 SPS, 2 alternating rounds at load 3) and end 3m at 1.00 / 1.00, but learn 2s3z later
 # per env step: 0.25 / 0.66 at 200k and 1.0 from 350-400k, against 1.00 / 0.91 and 1.0 from 200-250k
 # with 8 envs (32 envs with 1 minibatch: 3m 0.50 / 0.97 at 500k). So --num-envs stays 8.
-# Phase 2 on combat maps keeps the loralib init: the 3s5z ablation ran at 300k steps, not the
-# default 500k (docs/phase2.md), and no layer is narrow at rank 8 there (9+ actions).
+# Phase 2 on combat maps: the authors' init and the PS learning rate (5e-4; no layer is narrow at
+# rank 8 there, 9+ actions), measured side by side on 3s5z from shared PS checkpoints at 90k, to the
+# main grid's 300k (`python benchmarks/reproduce.py --grid phase2-combat`, seeds 1 / 2 / 3, win rate,
+# mean of the last 4 evals of 32 episodes): PS continued 0.93 / 0.36 / 0.02, before (peft, 3e-4)
+# 0.59 / 0.01 / 0.09 (IQM 0.23), now 0.52 / 0.47 / 0.11 (IQM 0.36); the init or the learning rate
+# alone did no better than before. Not measured at the default 500k.
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,
@@ -285,7 +290,7 @@ COMBAT_DEFAULTS = dict(
     gae_lambda=0.95,
     update_epochs=5,
     ent_coef=0.01,
-    lora_init="peft",
+    lora_init="authors",
     lora_full_rank="none",
 )
 ENV_DEFAULTS = {
