@@ -74,7 +74,7 @@ configs), on purpose or untested; none of these was changed without a measuremen
    gamma * V(final state) (theirs zero the advantage of the truncated step).
  - Phase 2 trains all adapters with one Adam optimiser and carries the critic, its optimiser and
    the value normaliser over from phase 1 (theirs restart them in a new run). Its learning rate is
-   3e-4 (`--lora-learning-rate`; theirs is the PS rate, 5e-4 on SMAC: `--lora-learning-rate None`).
+   the PS rate, as theirs (`--lora-learning-rate`).
 """
 
 from __future__ import annotations
