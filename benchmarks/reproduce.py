@@ -40,7 +40,8 @@ mean of its last 4 evals** (the last 20% of training; fewer when a run has fewer
 eval is reported only beside it. Each cell writes `marl_eval.json` in its run folder, in marl-eval's
 layout (env -> task -> algorithm -> seed -> step_<i> -> metrics, plus `absolute_metrics` holding
 the score), and `cell.json` (budget, switch step, trainable actor parameters, median training SPS).
-All cells merge into `<out>/marl_eval.json`.
+All cells merge into `<out>/marl_eval.json` (`--out`, by default docs/benchmarks/<grid>, which the docs pages
+include).
 
 Aggregation (benchmarks/report.py): per env and method, the IQM and mean of the scores over seeds
 with 95% stratified-bootstrap CIs (rliable), the probability of improvement of PS+LoRA over PS and
@@ -454,7 +455,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, help="episodes per eval (default: 32 combat, 10 MaMuJoCo)")
     parser.add_argument("--extra-flags", default="", help="flags for every run (--extra-flags=--num-envs=16)")
     parser.add_argument("--runs-dir", type=Path, help="default: runs/reproduce/<grid>")
-    parser.add_argument("--out", type=Path, help="figures, claims and merged JSON (default: results/<grid>)")
+    parser.add_argument("--out", type=Path, help="figures, tables, claims and merged JSON (default: docs/benchmarks/<grid>, "
+                        "which the docs pages include)")
     parser.add_argument("--launcher", choices=["local", "slurm"], default="local")
     parser.add_argument("--workers", type=int, default=2, help="local: cells at once, each on one torch thread")
     parser.add_argument("--partition", help="slurm: partition")
@@ -489,7 +491,7 @@ def main() -> None:
     g.budgets = {env: opts.total_timesteps or g.budgets.get(env) or DEFAULT_BUDGET[envs.is_mamujoco(env)]
                  for env in g.envs}
     runs_dir = opts.runs_dir or Path("runs/reproduce") / name
-    out = opts.out or Path("results") / name
+    out = opts.out or grid.ROOT / "docs" / "benchmarks" / name
     try:
         cells = grid_cells(runs_dir, g)
     except ValueError as err:
