@@ -299,3 +299,20 @@ def test_no_figure_at_repository_root():
         files = [p.name for p in ROOT.glob("*.png")]
     at_root = [f for f in files if "/" not in f]
     assert not at_root, f"figures at the repository root (move them under docs/): {', '.join(at_root)}"
+
+
+def table_rows(text: str, header: str) -> list[str]:
+    """The rows of the markdown table whose header line starts with `header`, header included."""
+    lines = text.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith(header)), None)
+    assert start is not None, f"no table starting with {header!r}"
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    return lines[start:end]
+
+
+def test_readme_claims_table_is_the_results_pages():
+    """The README shows the claims table that docs/benchmarks/claims.md holds (the results page
+    includes that file), so the two cannot drift apart."""
+    claims = ROOT / "docs" / "benchmarks" / "claims.md"
+    assert table_rows(README.read_text(), "| paper claim") == table_rows(claims.read_text(), "| paper claim"), (
+        "README.md's claims table differs from docs/benchmarks/claims.md: update both together")
