@@ -14,6 +14,11 @@ exclude_docs: |
 not_in_nav: |
   benchmarks/
 
+# Broken links and anchors fail `mkdocs build --strict`.
+validation:
+  links:
+    anchors: warn
+
 markdown_extensions:
   - tables
   - admonition
