@@ -98,37 +98,24 @@ from stable_baselines3.common.utils import explained_variance
 from tqdm import tqdm
 
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
-from sb3_lorasa.common import (
-    ConfigError,
-    EnvSpec,
-    GracefulInterrupt,
-    ValueNormalizer,
-    action_distribution,
-    action_log_probs,
+from sb3_lorasa.checkpoints import (
     check_compatible,
-    env_snapshot,
-    evaluate,
-    flat_actions,
     load_backbone,
     load_checkpoint,
-    make_array_env,
-    make_vec_env,
-    restore_vec_env,
     rng_state,
-    run_cli,
-    run_metadata,
-    sample_actions,
     save_checkpoint,
     set_rng_state,
-    to_env_actions,
-    warn_version_changes,
-    write_gif,
-    write_metadata,
     writing,
 )
+from sb3_lorasa.cli import GracefulInterrupt, run_cli
+from sb3_lorasa.distributions import action_distribution, action_log_probs, flat_actions, sample_actions
+from sb3_lorasa.errors import ConfigError
+from sb3_lorasa.evaluation import evaluate, write_gif
 from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
-from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, full_rank_layers
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
+from sb3_lorasa.provenance import run_metadata, warn_version_changes, write_metadata
 from sb3_lorasa.switch import switch_due, switch_metric
+from sb3_lorasa.vec_envs import EnvSpec, env_snapshot, make_array_env, make_vec_env, restore_vec_env, to_env_actions
 
 ALGO = "mappo"
 

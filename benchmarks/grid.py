@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from _scripts import load_script  # noqa: E402  (the scripts are files, not an installed package)
 
 import envs  # noqa: E402  (after the path set-up, for a source checkout)
-from sb3_lorasa.common import find_checkpoint  # noqa: E402
+from sb3_lorasa.checkpoints import find_checkpoint  # noqa: E402
 from sb3_lorasa.switch import AUTO_SWITCH  # noqa: E402
 
 

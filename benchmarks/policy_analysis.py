@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file fr
 import numpy as np
 
 from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
-from sb3_lorasa.common import ConfigError
+from sb3_lorasa.errors import ConfigError
 
 SUMMARY_POINTS = 10  # thresholds of the 100 shown in the sparsity table
 PAPER_NAMES = {  # the row labels of the paper's norm tables

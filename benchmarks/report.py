@@ -326,7 +326,7 @@ def plot_params(path: Path) -> Path:
     """Trainable actor parameters against the number of agents, rank 8 (a SMAC-sized agent, as in
     benchmarks/train_speed.py), from sb3_lorasa.analysis.actor_sizes."""
     from sb3_lorasa.analysis import actor_sizes
-    from sb3_lorasa.common import EnvSpec
+    from sb3_lorasa.vec_envs import EnvSpec
 
     plt = _pyplot()
     counts = [2, 4, 8, 16, 32]
@@ -377,9 +377,9 @@ def inference_times(env: str, rounds: int = 3) -> dict[str, float]:
     import torch
     from train_speed import inference_ms  # benchmarks/train_speed.py
 
-    from sb3_lorasa.common import EnvSpec, make_array_env
     from sb3_lorasa.lora import add_lora, merge_lora
     from sb3_lorasa.networks import RecurrentActor
+    from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
     spec = EnvSpec.of(make_array_env(env))
     torch.set_num_threads(1)  # as the training scripts run; two threads beside busy workers crawl

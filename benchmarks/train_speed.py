@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _scripts import load_script  # noqa: E402
 
 from sb3_lorasa.analysis import actor_sizes  # noqa: E402
-from sb3_lorasa.common import EnvSpec, make_array_env, make_vec_env  # noqa: E402
 from sb3_lorasa.lora import add_lora, merge_lora  # noqa: E402
 from sb3_lorasa.networks import RecurrentActor  # noqa: E402
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env  # noqa: E402
 
 mappo = load_script("mappo_lora")
 

@@ -11,22 +11,24 @@ Notation: for an adaptable layer (`AgentLinear`, the GRU projections included) a
 `g(i) = 0` for every agent; under SePS / NPS `W[g(i)]` is the agent's cluster / own weight.
 Only weight matrices are analysed: biases and LayerNorms carry no adapters.
 
+`load_actor` is `sb3_lorasa.checkpoints.load_actor`, re-exported here.
 `benchmarks/policy_analysis.py` prints all three for a checkpoint as markdown tables.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.stats import wasserstein_distance
 
 import envs
-from sb3_lorasa.common import EnvSpec, load_backbone, load_checkpoint, make_array_env, policy_step
-from sb3_lorasa.lora import AgentLinear, add_lora, agent_layers, count_parameters, load_lora_state_dict, merge_lora
+from sb3_lorasa.checkpoints import load_actor
+from sb3_lorasa.evaluation import policy_step
+from sb3_lorasa.lora import AgentLinear, add_lora, agent_layers, count_parameters, merge_lora
 from sb3_lorasa.networks import RecurrentActor
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
 __all__ = [
     "load_actor",
@@ -38,36 +40,6 @@ __all__ = [
     "collect_actions",
     "action_distances",
 ]
-
-
-# ----------------------------------------------------------------------------------------------
-# Loading
-# ----------------------------------------------------------------------------------------------
-def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
-    """`(actor, backbone dict)` of a run dir or checkpoint folder of either training script.
-
-    The actor is rebuilt from the checkpoint's `arch` entry (env sizes, width, sharing, SePS
-    clusters), gets its saved adapters if the run reached phase 2, and is left unmerged, so
-    `layer_norms` and `sparsity_comparison` can see the adapters. Only the weights are read
-    (`torch.load(weights_only=True)`, never the pickled envs), so checkpoints from anyone are safe.
-    Raises `ConfigError` for an unreadable checkpoint or one that needs pickle.
-    """
-    backbone, adapters, _ = load_checkpoint(checkpoint)
-    arch = backbone["arch"]
-    actor = RecurrentActor(
-        arch["obs_dim"],
-        arch["n_agents"],
-        arch["action_dim"],
-        arch["discrete"],
-        arch["hidden_size"],
-        arch["sharing"],
-        arch.get("clusters"),
-        arch.get("squash_actions", True),
-    )
-    if adapters:
-        load_lora_state_dict(actor, adapters)
-    load_backbone(actor, backbone["actor"], f"checkpoint {str(checkpoint)!r}")
-    return actor.eval(), backbone
 
 
 # ----------------------------------------------------------------------------------------------

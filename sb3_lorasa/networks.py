@@ -1,4 +1,4 @@
-"""The recurrent actor and the centralised critic used by both training scripts.
+"""The recurrent actor, the centralised critic and its value normaliser, used by both training scripts.
 
 Actor (the paper's 7 adaptable layers, hidden 64, ReLU):
 
@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from torch import nn
 
 from sb3_lorasa.lora import AgentGRU, AgentLinear, agent_layers, narrow_layers
@@ -111,7 +112,7 @@ class RecurrentActor(nn.Module):
     Discrete actions: the head gives logits. Continuous actions: a `GaussianHead` gives the mean
     and the (state-independent) log-std of a diagonal Gaussian over the pre-squash action `u`;
     with `squash` the env receives `tanh(u)` rescaled to its bounds, else `u` clipped to them
-    (`sb3_lorasa.common.to_env_actions`).
+    (`sb3_lorasa.vec_envs.to_env_actions`).
     """
 
     def __init__(
@@ -237,3 +238,30 @@ class Critic(nn.Module):
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
         state = state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1])
         return self.net(torch.cat([state, ids.expand(*state.shape[:-1], self.n_agents)], dim=-1)).squeeze(-1)
+
+
+class ValueNormalizer:
+    """MAPPO's ValueNorm, on SB3's RunningMeanStd: the critic predicts normalised values; returns are
+    normalised for its loss."""
+
+    def __init__(self) -> None:
+        self.stats = RunningMeanStd(shape=())
+
+    def update(self, returns: np.ndarray) -> None:
+        self.stats.update(returns.reshape(-1))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - float(self.stats.mean)) / float(np.sqrt(self.stats.var + 1e-8))
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * float(np.sqrt(self.stats.var + 1e-8)) + float(self.stats.mean)
+
+    def state_dict(self) -> dict:
+        return {"mean": float(self.stats.mean), "var": float(self.stats.var), "count": float(self.stats.count)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stats.mean, self.stats.var, self.stats.count = (
+            np.float64(state["mean"]),
+            np.float64(state["var"]),
+            float(state["count"]),
+        )

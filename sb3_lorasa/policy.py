@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_lorasa.analysis import load_actor
-from sb3_lorasa.common import EnvSpec, action_distribution, check_compatible, make_array_env, to_env_actions
+from sb3_lorasa.checkpoints import check_compatible, load_actor
+from sb3_lorasa.distributions import action_distribution
 from sb3_lorasa.lora import merge_lora
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env, to_env_actions
 
 __all__ = ["LoRASAPolicy", "load_policy"]
 

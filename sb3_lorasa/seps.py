@@ -28,7 +28,7 @@ from sklearn.metrics import silhouette_score
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
-from sb3_lorasa.common import EnvSpec, make_array_env, make_vec_env
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env
 
 
 def collect_transitions(vec_env: VecEnv, spec: EnvSpec, steps: int, seed: int) -> dict[str, np.ndarray]:

@@ -10,7 +10,9 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
-from sb3_lorasa.common import ConfigError, action_distribution, load_checkpoint
+from sb3_lorasa.checkpoints import load_checkpoint
+from sb3_lorasa.distributions import action_distribution
+from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.networks import RecurrentActor
 
 a2po = load_script("a2po_lora")
@@ -194,7 +196,7 @@ def test_smoke_with_and_without_lora_switch(tmp_path, env, rank):
 
 
 def _spec_and_args(env: str):
-    from sb3_lorasa.common import EnvSpec, make_array_env
+    from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
     return EnvSpec.of(make_array_env(env)), a2po.Args(env=env)
 

@@ -17,9 +17,10 @@ from sb3_lorasa.analysis import (
     sparsity_curve,
     weight_values,
 )
-from sb3_lorasa.common import EnvSpec, make_array_env, save_checkpoint
+from sb3_lorasa.checkpoints import save_checkpoint
 from sb3_lorasa.lora import AgentLinear, add_lora, lora_state_dict
 from sb3_lorasa.networks import ACTOR_LAYERS, RecurrentActor
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
 
 class Holder(nn.Module):

@@ -19,9 +19,18 @@ import pytest
 import torch
 from _scripts import ROOT, load_script, quick_args, read_csv
 
-from sb3_lorasa import common
-from sb3_lorasa.analysis import load_actor
-from sb3_lorasa.common import ConfigError, find_checkpoint, load_checkpoint, save_checkpoint
+from sb3_lorasa.checkpoints import (
+    ADAPTERS_FILE,
+    BACKBONE_FILE,
+    LATEST_FILE,
+    find_checkpoint,
+    load_actor,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.policy import load_policy
 
 mappo = load_script("mappo_lora")
@@ -38,7 +47,7 @@ class Payload:
 
 
 def _plain_backbone() -> dict:
-    return {"actor": {"w": torch.zeros(2)}, "global_step": 7, "rng": common.rng_state()}
+    return {"actor": {"w": torch.zeros(2)}, "global_step": 7, "rng": rng_state()}
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +71,11 @@ def test_crafted_checkpoint_is_refused_without_running_it(tmp_path, ps_run, wher
     shutil.copytree(find_checkpoint(ps_run), folder)
     marker = tmp_path / "payload_ran"
     if where == "adapters":
-        torch.save({"fc1": {"lora_A": Payload(marker)}}, folder / common.ADAPTERS_FILE)
+        torch.save({"fc1": {"lora_A": Payload(marker)}}, folder / ADAPTERS_FILE)
     else:
-        backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+        backbone = torch.load(folder / BACKBONE_FILE, weights_only=True)
         backbone["global_step"] = Payload(marker)
-        torch.save(backbone, folder / common.BACKBONE_FILE)
+        torch.save(backbone, folder / BACKBONE_FILE)
     calls = {
         "load_checkpoint": lambda: load_checkpoint(folder),
         "load_actor": lambda: load_actor(folder),
@@ -85,9 +94,9 @@ def test_crafted_checkpoint_is_refused_without_running_it(tmp_path, ps_run, wher
 
 def test_checkpoints_load_as_weights_only(ps_run):
     folder = find_checkpoint(ps_run)
-    backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+    backbone = torch.load(folder / BACKBONE_FILE, weights_only=True)
     assert backbone["global_step"] == 400
-    assert not (folder / common.ADAPTERS_FILE).exists()  # phase 1
+    assert not (folder / ADAPTERS_FILE).exists()  # phase 1
     assert load_checkpoint(ps_run)[2] is None  # the envs are read only on request (--resume)
     assert load_checkpoint(ps_run, env_state=True)[2] is not None
 
@@ -100,21 +109,21 @@ def _saved(obj) -> io.BytesIO:
 
 
 def test_rng_state_round_trips_as_plain_data():
-    state = common.rng_state()
+    state = rng_state()
     expected = (torch.rand(3), np.random.rand(3), np.random.randn(), random.random())
-    common.set_rng_state(torch.load(_saved(state), weights_only=True))
+    set_rng_state(torch.load(_saved(state), weights_only=True))
     got = (torch.rand(3), np.random.rand(3), np.random.randn(), random.random())
     assert torch.equal(expected[0], got[0]) and np.array_equal(expected[1], got[1]) and expected[2:] == got[2:]
 
 
 def test_old_format_checkpoint_is_refused_for_others_but_resumable(tmp_path):
     """Older versions pickled numpy's RNG state (an array) into backbone.pt."""
-    old = {**_plain_backbone(), "rng": {**common.rng_state(), "numpy": np.random.get_state()}}
+    old = {**_plain_backbone(), "rng": {**rng_state(), "numpy": np.random.get_state()}}
     save_checkpoint(tmp_path, 7, old, None, None)
     with pytest.raises(ConfigError, match="older sb3-lorasa version"):
         load_checkpoint(tmp_path)
     backbone, _, _ = load_checkpoint(tmp_path, env_state=True)
-    common.set_rng_state(backbone["rng"])
+    set_rng_state(backbone["rng"])
 
 
 # ---- Save order ------------------------------------------------------------------------------
@@ -179,9 +188,9 @@ def test_runs_and_checkpoints_record_provenance(ps_run):
 def test_resume_and_pretrained_warn_about_other_versions(tmp_path, capsys):
     run_dir = mappo.main(quick_args(mappo, tmp_path, "3m", "old", total_timesteps=200))
     folder = find_checkpoint(run_dir)
-    backbone = torch.load(folder / common.BACKBONE_FILE, weights_only=True)
+    backbone = torch.load(folder / BACKBONE_FILE, weights_only=True)
     backbone["metadata"]["versions"]["mujoco"] = "0.1"
-    torch.save(backbone, folder / common.BACKBONE_FILE)
+    torch.save(backbone, folder / BACKBONE_FILE)
     capsys.readouterr()
     mappo.main(replace(quick_args(mappo, tmp_path, "3m", "x", total_timesteps=400), resume=str(run_dir)))
     mappo.main(quick_args(mappo, tmp_path, "3m", "lora", total_timesteps=200, rank=2, pretrained=str(folder)))
@@ -214,7 +223,7 @@ def _run_until_killed(args: list[str], checkpoints: Path, kill_when) -> None:
 
 def _latest_step(checkpoints: Path) -> int:
     try:
-        return int((checkpoints / common.LATEST_FILE).read_text().strip().removeprefix("step_"))
+        return int((checkpoints / LATEST_FILE).read_text().strip().removeprefix("step_"))
     except (OSError, ValueError):
         return -1
 

@@ -13,7 +13,7 @@ from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
-from sb3_lorasa.common import action_distribution, action_log_probs, flat_actions, sample_actions
+from sb3_lorasa.distributions import action_distribution, action_log_probs, flat_actions, sample_actions
 from sb3_lorasa.lora import AgentGRU, AgentLinear, add_lora, merge_lora
 from sb3_lorasa.networks import Critic, RecurrentActor
 

@@ -15,7 +15,7 @@ from _scripts import ROOT
 from faulty_envs import AT, FaultyEnv
 
 from envs import ArrayEnv, EnvOutputError
-from sb3_lorasa.common import find_checkpoint, load_checkpoint
+from sb3_lorasa.checkpoints import find_checkpoint, load_checkpoint
 
 ENV_FAULTS = {  # fault -> what the one-line error says after "env 'faulty', step 30, "
     "nan_obs": "agent 'b': observation contains NaN or inf",

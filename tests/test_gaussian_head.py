@@ -7,7 +7,9 @@ import pytest
 import torch
 from stable_baselines3.common.distributions import DiagGaussianDistribution, SquashedDiagGaussianDistribution
 
-from sb3_lorasa.common import ConfigError, EnvSpec, action_distribution, load_backbone, to_env_actions
+from sb3_lorasa.checkpoints import load_backbone
+from sb3_lorasa.distributions import action_distribution
+from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.lora import (
     add_lora,
     count_parameters,
@@ -17,6 +19,7 @@ from sb3_lorasa.lora import (
     merge_lora,
 )
 from sb3_lorasa.networks import STD_LOGIT_INIT, STD_SCALE, RecurrentActor
+from sb3_lorasa.vec_envs import EnvSpec, to_env_actions
 
 N, D, A, H = 3, 5, 2, 8
 

@@ -11,7 +11,8 @@ import torch
 from _scripts import ROOT, last, load_script, read_csv
 from _scripts import quick_args as shared_quick_args
 
-from sb3_lorasa.common import ConfigError, load_checkpoint
+from sb3_lorasa.checkpoints import load_checkpoint
+from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.lora import agent_layers
 
 mappo = load_script("mappo_lora")
@@ -43,7 +44,7 @@ def test_smoke_each_sharing_mode(tmp_path, env, sharing):
 
 
 def _spec_and_args(env: str, sharing: str):
-    from sb3_lorasa.common import EnvSpec, make_array_env
+    from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
     return EnvSpec.of(make_array_env(env)), mappo.Args(env=env, sharing=sharing)
 

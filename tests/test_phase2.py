@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from sb3_lorasa.common import action_log_probs
+from sb3_lorasa.distributions import action_log_probs
 from sb3_lorasa.lora import (
     AgentLinear,
     add_lora,

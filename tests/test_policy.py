@@ -7,9 +7,10 @@ import pytest
 import torch
 from _scripts import load_script, quick_args
 
-from sb3_lorasa.analysis import load_actor
-from sb3_lorasa.common import EnvSpec, evaluate, make_array_env
+from sb3_lorasa.checkpoints import load_actor
+from sb3_lorasa.evaluation import evaluate
 from sb3_lorasa.policy import load_policy
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
 mappo = load_script("mappo_lora")
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_lorasa.common import EnvSpec, make_array_env, make_vec_env
 from sb3_lorasa.networks import ACTOR_LAYERS, RecurrentActor
 from sb3_lorasa.seps import agent_embeddings, cluster_agents, collect_transitions, seps_clusters
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env
 
 
 @pytest.fixture(scope="module")

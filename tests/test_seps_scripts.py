@@ -5,8 +5,10 @@ from dataclasses import replace
 import pytest
 from _scripts import load_script, quick_args
 
-from sb3_lorasa.common import ConfigError, EnvSpec, load_checkpoint, make_array_env
+from sb3_lorasa.checkpoints import load_checkpoint
+from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.lora import AgentLinear
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
 SCRIPTS = ["mappo_lora", "a2po_lora"]
 

@@ -79,7 +79,8 @@ def test_script_switches_on_auto_and_a_resume_keeps_the_evals(tmp_path):
 
     from _scripts import load_script, quick_args, read_csv
 
-    from sb3_lorasa.common import ConfigError, load_checkpoint
+    from sb3_lorasa.checkpoints import load_checkpoint
+    from sb3_lorasa.errors import ConfigError
 
     mappo = load_script("mappo_lora")
     common = dict(rank=4, switch_step="auto", eval_interval=200)

@@ -15,7 +15,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from envs import ArrayEnv
 from envs.combat import combat_env
 from envs.vec_combat import RESETS_PER_REFILL, VecCombatEnv, vec_combat_env
-from sb3_lorasa.common import ConfigError, env_snapshot, load_checkpoint, make_vec_env
+from sb3_lorasa.checkpoints import load_checkpoint
+from sb3_lorasa.errors import ConfigError
+from sb3_lorasa.vec_envs import env_snapshot, make_vec_env
 
 mappo = load_script("mappo_lora")
 

@@ -1,0 +1,182 @@
+"""The envs the training scripts run on: one `envs.ArrayEnv` (`make_array_env`), `num_envs` of them
+vectorised (`make_vec_env`: the compiled combat twin, SB3's DummyVecEnv or a watched
+SubprocVecEnv), snapshots of a vec env for `--resume`, and what the networks need to know about an
+env (`EnvSpec`, `to_env_actions`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+import envs
+from sb3_lorasa.errors import ConfigError
+
+
+def make_array_env(env_id: str, render_mode: str | None = None) -> envs.ArrayEnv:
+    """`envs.ArrayEnv` over `envs.make_env(env_id)`. The actor appends agent ids itself."""
+    kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
+    if envs.is_mamujoco(env_id):
+        kwargs["agent_id"] = False
+    return envs.ArrayEnv(envs.make_env(env_id, **kwargs), name=env_id)
+
+
+VEC_ENV_KINDS = ("auto", "numba", "dummy", "subproc")
+
+
+def make_vec_env(
+    env_id: str, num_envs: int, seed: int, kind: str = "auto", env_fns: list[Callable[[], Any]] | None = None
+) -> VecEnv:
+    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset).
+
+    `kind`: "numba" is `envs.vec_combat.VecCombatEnv` (combat maps only: all copies stepped in one
+    compiled call, the same trajectories as "dummy"); "dummy" / "subproc" are SB3's DummyVecEnv /
+    SubprocVecEnv of `ArrayEnv`s; "auto" is "numba" for combat maps and "dummy" otherwise.
+    """
+    if kind not in VEC_ENV_KINDS:
+        raise ConfigError(f"unknown vec env kind {kind!r}; known: {', '.join(VEC_ENV_KINDS)}")
+    if kind in ("auto", "numba") and env_fns is None:
+        combat = _combat_env(env_id)
+        if combat is not None:
+            from envs.vec_combat import VecCombatEnv
+
+            vec_env: VecEnv = VecCombatEnv(combat, num_envs)
+            vec_env.seed(seed)
+            return vec_env
+        if kind == "numba":
+            raise ConfigError(f"--vec-env numba needs a combat map, and {env_id!r} is not one: use auto or dummy")
+    fns = env_fns or [lambda: make_array_env(env_id) for _ in range(num_envs)]
+    vec_env = WatchedSubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
+    vec_env.seed(seed)
+    return vec_env
+
+
+class WorkerDied(RuntimeError):
+    """A `--vec-env subproc` worker process died."""
+
+
+class WatchedSubprocVecEnv(SubprocVecEnv):
+    """SB3's SubprocVecEnv that names a dead worker: a worker killed (SIGKILL, out of memory) closes
+    its pipe, so the next send or receive fails at once, and that becomes a one-line `WorkerDied`."""
+
+    def _died(self, doing: str) -> WorkerDied:
+        dead = []
+        for i, process in enumerate(self.processes):
+            process.join(timeout=1.0)  # a worker whose pipe closed exits within moments
+            if process.exitcode is not None:
+                code = process.exitcode
+                how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+                dead.append(f"worker {i} (pid {process.pid}, {how})")
+        self.closed = True  # nothing left to close cleanly
+        for process in self.processes:
+            if process.is_alive():
+                process.terminate()
+        return WorkerDied(f"--vec-env subproc: {', '.join(dead) or 'a worker'} died while {doing}")
+
+    @contextlib.contextmanager
+    def _watched(self, doing: str) -> Iterator[None]:
+        try:
+            yield
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise self._died(doing) from None
+
+    def step_async(self, actions: np.ndarray) -> None:
+        with self._watched("stepping the envs"):
+            super().step_async(actions)
+
+    def step_wait(self) -> Any:
+        with self._watched("stepping the envs"):
+            return super().step_wait()
+
+    def reset(self) -> Any:
+        with self._watched("resetting the envs"):
+            return super().reset()
+
+
+def _combat_env(env_id: str) -> Any | None:
+    """The PettingZoo env of `env_id` if it is a plain `CombatEnv` (any registered combat map), else
+    None: also for a subclass or an instance with a method replaced, which the twin would ignore."""
+    if envs.is_mamujoco(env_id):
+        return None
+    from envs.combat import CombatEnv
+
+    env = envs.make_env(env_id)
+    plain = type(env) is CombatEnv and not any(callable(value) for value in vars(env).values())
+    return env if plain else None
+
+
+def env_snapshot(vec_env: VecEnv) -> Any | None:
+    """What a checkpoint pickles to restore `vec_env` exactly (`--resume`), None where that is not
+    possible (SubprocVecEnv: its envs live in other processes)."""
+    if isinstance(vec_env, DummyVecEnv):
+        return vec_env.envs
+    from envs.vec_combat import VecCombatEnv
+
+    return vec_env if isinstance(vec_env, VecCombatEnv) else None
+
+
+def restore_vec_env(snapshot: Any, seed: int) -> VecEnv:
+    """The vec env of an `env_snapshot` (a VecCombatEnv, or the envs of a DummyVecEnv)."""
+    if isinstance(snapshot, VecEnv):
+        return snapshot
+    return make_vec_env("", len(snapshot), seed, "dummy", env_fns=[lambda e=e: e for e in snapshot])
+
+
+@dataclass
+class EnvSpec:
+    """What the networks need to know about an env."""
+
+    n_agents: int
+    obs_dim: int
+    state_dim: int
+    discrete: bool
+    action_dim: int  # discrete: number of actions; continuous: action dims per agent
+    action_low: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    action_high: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @classmethod
+    def of(cls, env: envs.ArrayEnv) -> EnvSpec:
+        obs_space = env.observation_space
+        n_agents, obs_dim = obs_space["obs"].shape
+        state_dim = obs_space["state"].shape[0]
+        if isinstance(env.action_space, spaces.MultiDiscrete):
+            return cls(n_agents, obs_dim, state_dim, True, int(env.action_space.nvec.max()))
+        return cls(
+            n_agents, obs_dim, state_dim, False, env.action_space.shape[1], env.action_space.low, env.action_space.high
+        )
+
+    def agent_action_space(self) -> spaces.Space:
+        if self.discrete:
+            return spaces.Discrete(self.action_dim)
+        return spaces.Box(-np.inf, np.inf, (self.action_dim,), np.float32)
+
+    def meta(self) -> dict:
+        return {
+            "n_agents": self.n_agents,
+            "obs_dim": self.obs_dim,
+            "state_dim": self.state_dim,
+            "discrete": self.discrete,
+            "action_dim": self.action_dim,
+        }
+
+
+def to_env_actions(actions: torch.Tensor, spec: EnvSpec, squash: bool = False) -> np.ndarray:
+    """Policy actions `(E, N, ...)` -> what `ArrayEnv.step` takes.
+
+    Continuous actions are the Gaussian samples `u`: with `squash`, `tanh(u)` rescaled from
+    (-1, 1) to the env's bounds; otherwise `u` clipped to the bounds.
+    """
+    actions = actions.cpu().numpy()
+    if spec.discrete:
+        return actions.astype(np.int64)
+    if squash:
+        return spec.action_low + (np.tanh(actions) + 1.0) * 0.5 * (spec.action_high - spec.action_low)
+    return np.clip(actions, spec.action_low, spec.action_high)
