@@ -211,7 +211,7 @@ class Args:
     threads: int = 1
     """torch CPU threads (small networks run fastest on one)"""
     compile: bool = False
-    """torch.compile the actor's forward in the update (opt-in: measured in README, Training speed)"""
+    """torch.compile the actor's forward in the update (opt-in: slower on CPU, docs/benchmarks.md)"""
     progress_bar: bool = True
     """show a progress bar (otherwise SB3's logger prints a table per iteration)"""
     track: bool = False

@@ -6,7 +6,7 @@ Plays `--episodes` episodes per map and team (env seeds 0, 1, ...) with three te
 random legal actions, SMAC's scripted team (`envs.combat.heuristic_policy`, SMAC's `heuristic_ai`)
 and a team that focuses its fire (`envs.combat.focus_fire_policy`). Prints a markdown table, one
 row per map: each win rate with its 95% Wilson score interval, and the SMAC paper's figure for
-its heuristic team where the paper has one (recalled to about +-10 points, see the README).
+its heuristic team where the paper has one (recalled to about +-10 points, see docs/envs/combat.md).
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
-"""Reproduce the README's learning results: the final greedy evaluation of each method over seeds,
-and learning curves (eval return or win rate against env steps, mean and a +-1 std band over seeds).
+"""Reproduce the learning results of docs/results.md: the final greedy evaluation of each method over
+seeds, and learning curves (eval return or win rate against env steps, mean and a +-1 std band over seeds).
 
-    python benchmarks/learning_results.py --jobs 2 --plot mamujoco_curves.png   # MAPPO PS / PS+LoRA, 3 seeds, 1M steps
+    # MAPPO PS / PS+LoRA, 3 seeds, 1M steps:
+    python benchmarks/learning_results.py --jobs 2 --plot docs/benchmarks/learning_mamujoco/learning_curves.png
     python benchmarks/learning_results.py --algos a2po --envs walker3x2 --total-timesteps 200000
     python benchmarks/learning_results.py --runs-dir runs/clip --extra-flags=--no-squash-actions
     python benchmarks/learning_results.py --table-only                         # only read finished runs

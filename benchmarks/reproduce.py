@@ -432,7 +432,7 @@ def plan(cells: list[GridCell], workers: int) -> str:
         if cell.base is not None and cell.switch == "auto":
             steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
         cost = 1.05 if "nps" in cell.method else 1.0
-        if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo (README)
+        if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo (docs/benchmarks.md)
             cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0
         episodes = int(cell.extra[cell.extra.index("--eval-episodes") + 1])
         eval_steps = steps / cell.eval_interval * episodes * (1000 if envs.is_mamujoco(cell.env) else 100)

@@ -25,7 +25,7 @@ maps: a square block of touching units (`square_block`), 14 from the other army'
 (SMAClite's group centres, beyond sight range), with the types listed first (stalkers, colossi,
 medivacs) at the back; the block's y and each unit are jittered by the seed. SMAC's exact layouts
 are not known here, and the layout moves the scripted teams' win rates
-(benchmarks/combat_calibration.py) by tens of points; the README compares the layouts we tried.
+(benchmarks/combat_calibration.py) by tens of points; docs/envs/combat.md compares the layouts we tried.
 
 The built-in enemy follows SC2's per-unit targeting, as SMAC's maps set it up:
 - at reset every enemy gets one attack-move order toward the centre of the allies' start; nothing

@@ -153,7 +153,9 @@ def test_one_agent_update_equals_mappo(tmp_path, loop_order):
     """One agent: no preceding agents, clip eps_1 = eps, plain GAE -> the same weights as MAPPO after a
     PS update and a LoRA update (same seeds, same batches)."""
     # a large step so that some ratios leave the clip range: the clip itself is compared too
-    common = dict(total_timesteps=400, rank=4, switch_step=200, learning_rate=5e-3, update_epochs=8, num_minibatches=1)
+    # and the same phase 2 in both (their defaults differ: MAPPO's is the authors', A2PO's loralib's)
+    common = dict(total_timesteps=400, rank=4, switch_step=200, learning_rate=5e-3, update_epochs=8, num_minibatches=1,
+                  lora_init="peft", lora_full_rank="none", lora_learning_rate=3e-4)
     m_dir = mappo.main(quick_args(mappo, tmp_path, ONE_AGENT, "mappo", **common))
     a_dir = a2po.main(quick_args(a2po, tmp_path, ONE_AGENT, "a2po", loop_order=loop_order, **common))
     m, m_adapters, _ = load_checkpoint(m_dir)
