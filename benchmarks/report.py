@@ -4,6 +4,8 @@ Reads only the results on disk: `marl_eval.json` and `cell.json` in each run fol
 policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
 
     marl_eval.json        every cell merged, in marl-eval's layout
+    runs.json             what the tables are computed from (each run's evals and cell.json, the
+                          bootstrap resamples, the ablations), so that `--check` can recompute them
     aggregate.md          per env and method: seeds, IQM and mean of the score with 95% CIs, final eval
     claims.md             each paper claim, what we measured with its CI, and a verdict
     learning_curves.png   per env: IQM over seeds at each eval step with a 95% CI band, one line per method
@@ -16,6 +18,10 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     phase2_entropy.png    the policy entropy at each eval, PS against the phase-2 rows (where run)
     policy_<env>.png      one PS+LoRA actor: Wasserstein distances between agents, sparsity, layer norms
 
+`python benchmarks/report.py --check docs/benchmarks` recomputes the tables of every folder there that
+has a runs.json and exits 1, naming each table that differs (CI runs it, so a table edited by hand or
+left behind by a change of this module fails).
+
 The score of a run is the mean of its last 4 evals (`score`). CIs are percentile
 stratified-bootstrap intervals over seeds (rliable). A verdict compares two methods by the
 probability of improvement P(X > Y) over their seeds, with its 95% CI:
@@ -26,7 +32,9 @@ probability of improvement P(X > Y) over their seeds, with its 95% CI:
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass
@@ -270,6 +278,57 @@ def aggregate_table(runs: list[Run], agg: dict) -> str:
     return "\n".join(lines)
 
 
+def make_tables(runs: list[Run], reps: int, ablations: dict[str, dict]) -> tuple[dict, dict[str, str]]:
+    """The aggregate and the markdown tables of a grid: {file name: text}."""
+    agg = aggregate(runs, reps)
+    tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
+    if phase2 := phase2_table(runs, agg, reps, ablations["phase2"]):
+        tables["phase2.md"] = phase2
+    return agg, tables
+
+
+# ---- The record the tables come from, and the check that they are fresh ----------------------------------
+RECORD = "runs.json"
+
+
+def save_record(path: Path, runs: list[Run], reps: int, ablations: dict[str, dict]) -> None:
+    """Everything `make_tables` reads, as JSON (ablation keys such as 0.1 or 8 kept as pairs)."""
+    record = {"reps": reps,
+              "ablations": {name: [[k, v] for k, v in methods.items()] for name, methods in ablations.items()},
+              "runs": [{"algo": r.algo, "env": r.env, "method": r.method, "seed": r.seed, "steps": r.steps.tolist(),
+                        "values": r.values.tolist(), "meta": r.meta} for r in runs]}
+    path.write_text(json.dumps(record) + "\n")
+
+
+def load_record(path: Path) -> tuple[list[Run], int, dict[str, dict]]:
+    record = json.loads(path.read_text())
+    runs = [Run(r["algo"], r["env"], r["method"], r["seed"], np.array(r["steps"]), np.array(r["values"]), r["meta"])
+            for r in record["runs"]]
+    ablations = {name: {k: v for k, v in pairs} for name, pairs in record["ablations"].items()}
+    return runs, record["reps"], ablations
+
+
+def stale_tables(root: Path) -> list[str]:
+    """One line for each table under `root/<grid>/` that differs from what its runs.json gives now."""
+    problems = []
+    for path in sorted(root.glob(f"*/{RECORD}")):
+        _, tables = make_tables(*load_record(path))
+        for name, text in tables.items():
+            table = path.parent / name
+            if not table.exists() or table.read_text() != text + "\n":
+                problems.append(f"{table} is stale: regenerate it with python benchmarks/reproduce.py "
+                                f"--grid {path.parent.name} --plots-only (or python benchmarks/report.py "
+                                f"--tables {path.parent})")
+    return problems
+
+
+def write_tables(folder: Path) -> None:
+    """Rewrite the tables of `folder` from its runs.json (no figures, no timing)."""
+    _, tables = make_tables(*load_record(folder / RECORD))
+    for name, text in tables.items():
+        (folder / name).write_text(text + "\n")
+
+
 # ---- Figures -----------------------------------------------------------------------------------------
 def _pyplot():
     import matplotlib
@@ -477,10 +536,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
         return
     out.mkdir(parents=True, exist_ok=True)
     (out / "marl_eval.json").write_text(json.dumps(merged, indent=1))
-    agg = aggregate(runs, reps)
-    tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
-    if phase2 := phase2_table(runs, agg, reps, ablations["phase2"]):
-        tables["phase2.md"] = phase2
+    save_record(out / RECORD, runs, reps, ablations)
+    agg, tables = make_tables(runs, reps, ablations)
     for name, text in tables.items():
         (out / name).write_text(text + "\n")
         print(f"\n{text}")
@@ -502,3 +559,23 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
             if lora:
                 written.append(plot_policy(lora[0].path, env, out / f"policy_{env}.png", policy_episodes))
     print("\nwrote " + ", ".join(str(p) for p in [out / "marl_eval.json", *(out / n for n in tables), *written] if p))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Check or rewrite the tables of benchmark folders "
+                                     "from their runs.json (the figures come from benchmarks/reproduce.py).")
+    parser.add_argument("--check", type=Path, metavar="ROOT", help="exit 1 if a table under ROOT/<grid>/ is stale")
+    parser.add_argument("--tables", type=Path, metavar="FOLDER", help="rewrite the tables of FOLDER")
+    opts = parser.parse_args()
+    if opts.tables:
+        write_tables(opts.tables)
+    if opts.check:
+        problems = stale_tables(opts.check)
+        print("\n".join(problems) or f"every table under {opts.check} is fresh")
+        sys.exit(1 if problems else 0)
+    if not (opts.tables or opts.check):
+        parser.error("give --check ROOT or --tables FOLDER")
+
+
+if __name__ == "__main__":
+    main()

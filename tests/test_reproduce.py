@@ -2,6 +2,7 @@
 figures, claims), the Slurm path through submitit's local executor, and the grid's auto-switch legs."""
 
 import json
+import shutil
 import sys
 
 import numpy as np
@@ -164,3 +165,20 @@ def test_local_schedule_hands_out_cells_as_workers_free_up_lora_cells_first(tmp_
 
     assert reproduce.schedule(cells, OneWorker(), poll=0) == []
     assert started == ["ps", "ps+lora", "nps"]  # the LoRA cell, ready once PS kept its switch, before NPS
+
+
+def test_report_check_finds_a_stale_table(smoke_grid, tmp_path):
+    """`report.py --check` recomputes a grid's tables from its runs.json: fresh right after the grid,
+    stale once a table is edited by hand, fresh again after `--tables` rewrites it."""
+    _, out = smoke_grid
+    folder = tmp_path / "smoke"
+    folder.mkdir()
+    for name in (report.RECORD, "aggregate.md", "claims.md"):
+        shutil.copy(out / name, folder / name)
+    assert report.stale_tables(tmp_path) == []
+    text = (folder / "claims.md").read_text()
+    (folder / "claims.md").write_text(text.replace("P(", "P (", 1))  # one table cell edited by hand
+    stale = report.stale_tables(tmp_path)
+    assert len(stale) == 1 and "claims.md is stale" in stale[0] and "--grid smoke --plots-only" in stale[0]
+    report.write_tables(folder)
+    assert (folder / "claims.md").read_text() == text and report.stale_tables(tmp_path) == []
