@@ -13,8 +13,9 @@ Implementation details (the numbers mark the code below):
      normalisation (the critic predicts normalised values; GAE uses denormalised ones).
  [3] Continuous actions: the paper code's head (its `gaussian_version: 3`). The mean comes from
      `head.mean`; the std is state-independent, std = 0.5 * sigmoid(p), one p per action dim
-     (per group for NPS / MTL / SePS), starting at p = 1 (std 0.37). In phase 2 each agent gets a
-     rank-r adapter on p, like on every weight (sb3_lorasa/networks.py `GaussianHead`). Our first
+     (per group for NPS / MTL / SePS), starting at p = 1 (std 0.37). In phase 2 each agent gets its
+     own adapter on p, like on every weight: a full-rank delta by default, see [9]
+     (sb3_lorasa/networks.py `GaussianHead`). Our first
      head gave a state-dependent log-std; with no entropy bonus it collapsed to std 0.08 and
      Walker 3x2 stalled near a return of 120. The Gaussian is over the pre-squash action u, and
      the buffer stores u: with --squash-actions the env gets tanh(u) rescaled to its bounds, with
@@ -38,11 +39,11 @@ Implementation details (the numbers mark the code below):
      (B A = 0, so the policy is unchanged: the max output difference is logged); a new optimiser
      trains only the adapters, while the critic and the value normaliser carry on. Each agent's
      adapters get gradients only from that agent's samples, because the agent axis is kept.
-     On MaMuJoCo the adapters follow the authors' code: A = 0 and B ~ U(+-1/sqrt(r))
-     (`--lora-init authors`), and the narrow layers (the std parameter, the mean head) train a
-     full-rank zero-initialised delta with scaling 1 (`--lora-full-rank narrow`); the loralib
-     choice (A random, B = 0, rank-r products everywhere) let the std adapter collapse the entropy
-     (measured in MAMUJOCO_DEFAULTS, docs/phase2.md). The adapters' learning rate is the PS one.
+     The adapters follow the authors' code: A = 0 and B ~ U(+-1/sqrt(r)) (`--lora-init authors`),
+     the PS learning rate, and on MaMuJoCo the narrow layers (the std parameter, the mean head)
+     train a full-rank zero-initialised delta with scaling 1 (`--lora-full-rank narrow`); the
+     loralib choice (A random, B = 0, rank-r products everywhere) let the std adapter collapse the
+     entropy (measured in MAMUJOCO_DEFAULTS and COMBAT_DEFAULTS, docs/phase2.md).
      The logs show each agent's entropy and std and each layer's adapter norm.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
