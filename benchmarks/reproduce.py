@@ -2,7 +2,7 @@
 draw the figures and print the claims table.
 
     python benchmarks/reproduce.py --grid smoke                   # the test suite's run, under a minute
-    python benchmarks/reproduce.py --grid main --workers 2        # about 2.5 h on 2 cores (see Sizing)
+    python benchmarks/reproduce.py --grid main --workers 2        # about 4.2 h on 2 cores (see Sizing)
     python benchmarks/reproduce.py --grid ranks --workers 2       # about 25 min
     python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
@@ -57,7 +57,8 @@ that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins 
 300k (the slow test reaches a return of about 1900 there), walker3x2 300k (the slowest env per
 step; PS reaches about 500 at 500k, so Walker is the least converged of the four and its verdicts
 the weakest). That is about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h
-on 2 workers (`--plan` says 2.2 h; the grid took 2 h 9 min). The ablations run 3 seeds on one env
+on 2 workers (`--plan` said 2.2 h; that grid took 2 h 9 min). With MTL, SePS and SePS+LoRA
+added (SePS on the envs with 3+ agents) the main grid has 110 cells, and `--plan` says 4.2 h. The ablations run 3 seeds on one env
 each: ranks on 2s3z, layers on halfcheetah2x3, the switch on walker3x2 and 2s3z. `--plan` prints
 the estimate of any grid from `SPS`; rerun it with the throughput issue's speedups and raise the
 budgets to fill the same time.
@@ -153,7 +154,11 @@ class Grid:
 
 
 GRIDS = {
-    "main": Grid(["2s3z", "3s5z", "halfcheetah2x3", "walker3x2"], ["ps", "ps+lora", "nps"], [1, 2, 3, 4, 5],
+    # Every method of the paper's main figure (SePS only where there are more than 2 agents). The
+    # results page shows its run of 2026-12-14 with PS, PS+LoRA and NPS only, before phase 2 followed
+    # the authors' code.
+    "main": Grid(["2s3z", "3s5z", "halfcheetah2x3", "walker3x2"], ["ps", "ps+lora", "nps", "mtl", "seps", "seps+lora"],
+                 [1, 2, 3, 4, 5],
                  {"2s3z": 200_000, "3s5z": 300_000, "walker3x2": 300_000, "halfcheetah2x3": 300_000}),
     "ranks": Grid(["2s3z"], ["ps", *RANKS.values()], [1, 2, 3], {"2s3z": 200_000}),
     "switch": Grid(["walker3x2", "2s3z"], ["ps", *SWITCHES.values()], [1, 2, 3],
