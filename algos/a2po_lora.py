@@ -5,6 +5,8 @@
     python algos/a2po_lora.py --env 2s3z --sharing nps            # one network per agent
     python algos/a2po_lora.py --env 3m --agent-order random --loop-order agent  # ablations
     python algos/a2po_lora.py --eval-only --checkpoint runs/<run>  # merged adapters, deterministic
+    python algos/a2po_lora.py --env 3m --max-allies 8 --max-enemies 8 --agent-id-width 8 --rank 0   # 8m's sizes
+    python algos/a2po_lora.py --env 8m --agent-id-width 8 --rank 8 --pretrained runs/<that run>  # 3m -> 8m [1]
 
 A2PO (Wang et al., ICLR 2023) is MAPPO with an agent-by-agent update; everything else is the MAPPO
 script's. `diff algos/mappo_lora.py algos/a2po_lora.py` shows exactly what A2PO changes.
@@ -12,7 +14,10 @@ script's. `diff algos/mappo_lora.py algos/a2po_lora.py` shows exactly what A2PO 
 Implementation details (the numbers mark the code below):
  [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, input LayerNorm, orthogonal
      init with gain 0.01 on the head; every layer is an `AgentLinear`, so PS / NPS / MTL are group
-     tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id.
+     tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id,
+     padded with zeros to `--agent-id-width` (0: none). A PS backbone moves to another combat map
+     of the same sizes (`--max-allies` / `--max-enemies` pad the layout; sb3_lorasa/transfer.py):
+     `--pretrained` of it gives each agent there a fresh adapter, `--eval-only --env` runs it zero-shot.
  [2] Centralised critic on [global state, one-hot agent id], shared by all agents, with value
      normalisation (the critic predicts normalised values; GAE uses denormalised ones).
  [3] Continuous actions: the paper code's head (its `gaussian_version: 3`). The mean comes from
@@ -107,7 +112,16 @@ from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lo
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
 from sb3_lorasa.provenance import run_metadata, warn_version_changes, write_metadata
 from sb3_lorasa.switch import switch_due, switch_metric
-from sb3_lorasa.vec_envs import EnvSpec, env_snapshot, make_array_env, make_vec_env, restore_vec_env, to_env_actions
+from sb3_lorasa.transfer import check_fits, check_id_width, eval_args, load_pretrained, with_own_agent_buffers
+from sb3_lorasa.vec_envs import (
+    EnvSpec,
+    env_options,
+    env_snapshot,
+    make_array_env,
+    make_vec_env,
+    restore_vec_env,
+    to_env_actions,
+)
 
 ALGO = "a2po"
 
@@ -185,8 +199,24 @@ class Args:
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
     pretrained: str | None = None
-    """start phase 2 at once from this PS run or checkpoint (the paper's two-step recipe); loaded as
-    weights only, so a checkpoint from anyone is safe"""
+    """start from this PS run or checkpoint, loaded as weights only (a checkpoint from anyone is safe):
+    with --rank > 0 phase 2 starts at once (the paper's two-step recipe); with --rank 0 phase 1 starts
+    from its weights and trains all of them (fine-tuning, with a new actor optimiser). Its env may be
+    another combat map with the same observation, state and action sizes and agent id width (see
+    --max-allies, --max-enemies, --agent-id-width; --sharing ps only): every agent there starts from
+    the shared policy (with --rank > 0, with a fresh adapter of its own)"""
+    pretrained_critic: Literal["transfer", "fresh"] = "transfer"
+    """with --pretrained: transfer loads its critic, the critic's optimiser and the value normaliser;
+    fresh starts them anew"""
+    max_allies: int | None = None
+    """combat maps: pad the observation, state and action layout to this many allies (absent units are
+    all zeros), so that maps of one family share their sizes (3m and 8m at 8 / 8; default: the map's own)"""
+    max_enemies: int | None = None
+    """combat maps: pad the layout to this many enemies (their attack actions are always masked off)"""
+    agent_id_width: int | None = None
+    """width of the one-hot agent id of actor and critic (default: the number of agents); a larger width
+    pads it with zeros, so the networks fit maps with up to that many agents; 0: no id (agents are then
+    told apart by their own features, such as the unit type)"""
     eval_interval: int = 50_000
     """evaluate every this many env steps (0: only at the end)"""
     eval_episodes: int = 10
@@ -197,7 +227,9 @@ class Args:
     """continue this run dir with its saved flags (only --total-timesteps may change, to extend it);
     this unpickles the saved envs, which can run code: resume only your own runs"""
     eval_only: bool = False
-    """only evaluate --checkpoint (adapters merged) and exit"""
+    """only evaluate --checkpoint (adapters merged) and exit; on --env if one other than the default is
+    given (a PS checkpoint of another map with the same sizes: zero-shot transfer), with --max-allies /
+    --max-enemies from the flags or else from the checkpoint"""
     checkpoint: str | None = None
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
@@ -318,7 +350,7 @@ def resolve_args(args: Args, discrete: bool) -> Args:
             args.rank == 0 or args.switch_step != "auto" or args.eval_interval > 0,
             "--switch-step auto decides on the evals: it needs --eval-interval > 0",
         ),
-        (args.pretrained is None or args.rank > 0, "--pretrained needs --rank > 0 (it starts the LoRA phase)"),
+        (args.pretrained is not None or args.pretrained_critic == "transfer", "--pretrained-critic needs --pretrained"),
         (
             not set(args.lora_layers) - set(ACTOR_LAYERS),
             f"--lora-layers: unknown {sorted(set(args.lora_layers) - set(ACTOR_LAYERS))}; "
@@ -346,6 +378,7 @@ def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[i
         args.sharing,
         clusters,
         args.squash_actions,
+        args.agent_id_width,
     ).to(device).compile_update(args.compile)
 
 
@@ -358,6 +391,7 @@ def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
         "sharing": args.sharing,
         "clusters": clusters,
         "squash_actions": args.squash_actions,
+        "agent_id_width": spec.n_agents if args.agent_id_width is None else args.agent_id_width,
     }
 
 
@@ -365,8 +399,9 @@ def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
     """[12] SePS groups: those of the checkpoint this run continues, else clustered afresh."""
     if args.sharing != "seps":
         return None
-    if checkpoint is not None and checkpoint["arch"].get("clusters") is not None:
-        return checkpoint["arch"]["clusters"]
+    arch = checkpoint["arch"] if checkpoint is not None else {}
+    if arch.get("clusters") is not None and arch["env"] == args.env:  # another map's clusters do not fit
+        return arch["clusters"]
     from sb3_lorasa.seps import seps_clusters  # imports scikit-learn (seconds), so only for SePS runs
 
     try:
@@ -520,12 +555,14 @@ def main(args: Args) -> Path:
         )
 
     # ---- Environments ------------------------------------------------------------------------
+    options = env_options(args.env, args.max_allies, args.max_enemies)
     try:
-        probe_env = make_array_env(args.env)
+        probe_env = make_array_env(args.env, **options)
     except ValueError as err:
         raise ConfigError(str(err)) from None
     spec = EnvSpec.of(probe_env)
     args = resolve_args(args, spec.discrete)
+    check_id_width(args.agent_id_width, spec.n_agents)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -543,7 +580,7 @@ def main(args: Args) -> Path:
     if clusters is not None:
         print(f"SePS clusters (group of each agent): {clusters}", file=sys.stderr)
     actor = make_actor(spec, args, device, clusters)
-    critic = Critic(spec.state_dim, N, args.hidden_size).to(device)
+    critic = Critic(spec.state_dim, N, args.hidden_size, args.agent_id_width).to(device)
     value_norm = ValueNormalizer()
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -564,15 +601,13 @@ def main(args: Args) -> Path:
         phase = 2
         return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
 
-    if pretrained is not None:
-        check_compatible(pretrained["arch"], architecture(spec, args, clusters), f"--pretrained {args.pretrained}")
-        warn_version_changes(pretrained.get("metadata"), metadata, f"--pretrained {args.pretrained}")
-        if pretrained["phase"] != 1:
-            raise ConfigError(f"--pretrained {args.pretrained}: expected a phase-1 (no adapters) checkpoint")
-        load_backbone(actor, pretrained["actor"], f"--pretrained {args.pretrained}")
-        critic.load_state_dict(pretrained["critic"])
-        value_norm.load_state_dict(pretrained["value_norm"])
-        critic_optimizer.load_state_dict(pretrained["critic_optimizer"])
+    if pretrained is not None:  # [9] phase 2 from it (--rank > 0), or all of it fine-tuned (--rank 0)
+        what = f"--pretrained {args.pretrained}"
+        load_pretrained(
+            pretrained, architecture(spec, args, clusters), what, actor, critic, value_norm, critic_optimizer,
+            args.pretrained_critic,
+        )
+        warn_version_changes(pretrained.get("metadata"), metadata, what)
 
     # ---- Run folder, logger ----------------------------------------------------------------------
     if resumed:
@@ -622,13 +657,13 @@ def main(args: Args) -> Path:
         hidden = torch.as_tensor(env_state["hidden"], device=device)
         recent_returns, recent_wins = env_state["recent_returns"], env_state["recent_wins"]
     else:
-        vec_env = make_vec_env(args.env, E, args.seed + 1000 * iteration, args.vec_env)
+        vec_env = make_vec_env(args.env, E, args.seed + 1000 * iteration, args.vec_env, options=options)
         next_obs, next_starts = vec_env.reset(), np.ones(E, np.float32)
         hidden = actor.initial_state(E, device)
         recent_returns, recent_wins = deque(maxlen=20), deque(maxlen=20)
     eval_env = probe_env
 
-    if args.pretrained and phase == 1:
+    if args.pretrained and phase == 1 and args.rank > 0:
         diff = start_lora_phase(torch.as_tensor(next_obs["obs"], device=device), hidden)
         logger.record("lora/switch_max_output_diff", diff)
 
@@ -902,19 +937,24 @@ def eval_only(args: Args) -> Path:
     if not args.checkpoint:
         raise ConfigError("--eval-only needs --checkpoint RUN_DIR_OR_FOLDER")
     backbone, adapters, _ = load_checkpoint(args.checkpoint)
-    saved = Args(**backbone["args"])
+    saved = eval_args(args, Args(**backbone["args"]))  # on --env, if given: zero-shot on another map
+    what = f"--checkpoint {args.checkpoint}"
     render_mode = "rgb_array" if args.capture_gif else None
+    options = env_options(saved.env, saved.max_allies, saved.max_enemies)
     try:
-        env = make_array_env(saved.env, render_mode=render_mode)
+        env = make_array_env(saved.env, render_mode=render_mode, **options)
     except ValueError as err:
         raise ConfigError(str(err)) from None
     spec = EnvSpec.of(env)
     clusters = backbone["arch"].get("clusters")
-    check_compatible(backbone["arch"], architecture(spec, saved, clusters), f"--checkpoint {args.checkpoint}")
+    check_fits(backbone["arch"], architecture(spec, saved, clusters), what)
     actor = make_actor(spec, saved, torch.device(args.device), clusters)
     if adapters:
+        if saved.env != backbone["arch"]["env"]:
+            raise ConfigError(f"{what}: its adapters belong to the agents of {backbone['arch']['env']}; "
+                              f"evaluate a PS (phase-1) checkpoint on {saved.env}")
         load_lora_state_dict(actor, adapters)
-    load_backbone(actor, backbone["actor"], f"--checkpoint {args.checkpoint}")
+    load_backbone(actor, with_own_agent_buffers(backbone["actor"], actor), what)
     frames: list | None = [] if args.capture_gif else None
     result = evaluate(
         actor, env, spec, 1 if args.capture_gif else args.eval_episodes, args.seed + 10_000, args.device, frames

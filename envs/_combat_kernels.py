@@ -514,12 +514,13 @@ def _unit_feats(units: np.ndarray, u: int, out: np.ndarray, k: int, shield_bits:
 @njit(cache=True)
 def fill_obs(
     units: np.ndarray, n_allies: int, ally_shield: int, enemy_shield: int, type_bits: int,
-    masks: np.ndarray, obs: np.ndarray,
+    pad_allies: int, pad_enemies: int, masks: np.ndarray, obs: np.ndarray,
 ) -> None:
     """SMAC's per-agent observation (dead agents and units out of sight are zeros):
     4 move bits | per enemy [attackable, dist, dx, dy, hp, (shield), (type)] |
     per other ally [visible, dist, dx, dy, hp, (shield), (type)] | own [hp, (shield), (type)].
-    Distances and offsets are divided by the sight range."""
+    Distances and offsets are divided by the sight range. `pad_enemies` and `pad_allies` absent
+    units (all zeros, as an unseen unit) follow each team's block (`CombatEnv`'s max_enemies / max_allies)."""
     obs[:] = 0.0
     n_enemies = units.shape[0] - n_allies
     enemy_size = 5 + enemy_shield + type_bits
@@ -543,6 +544,7 @@ def fill_obs(
                 row[k + 3] = (units[u, Y] - units[i, Y]) / SIGHT_RANGE
                 _unit_feats(units, u, row, k + 4, enemy_shield, type_bits)
             k += enemy_size
+        k += pad_enemies * enemy_size
         for j in range(n_allies):
             if j == i:
                 continue
@@ -554,22 +556,27 @@ def fill_obs(
                 row[k + 3] = (units[j, Y] - units[i, Y]) / SIGHT_RANGE
                 _unit_feats(units, j, row, k + 4, ally_shield, type_bits)
             k += ally_size
+        k += pad_allies * ally_size
         _unit_feats(units, i, row, k, ally_shield, type_bits)
 
 
 @njit(cache=True)
 def fill_state(
     units: np.ndarray, n_allies: int, ally_shield: int, enemy_shield: int, type_bits: int,
-    width: float, height: float, last_actions: np.ndarray, state: np.ndarray,
+    pad_allies: int, pad_enemies: int, width: float, height: float, last_actions: np.ndarray, state: np.ndarray,
 ) -> None:
     """SMAC's global state (dead units are zeros): per ally [hp, cooldown (medivac: energy),
     x, y, (shield), (type)] | per enemy [hp, x, y, (shield), (type)] | last actions one-hot.
-    Positions are relative to the arena centre and divided by the arena size."""
+    Positions are relative to the arena centre and divided by the arena size. `pad_allies` and
+    `pad_enemies` absent units (zeros) follow each team's block, and the absent allies' last
+    actions (zeros) follow those of the allies."""
     state[:] = 0.0
     cx, cy = 0.5 * width, 0.5 * height
     k = 0
     for u in range(units.shape[0]):
         ally = u < n_allies
+        if u == n_allies:
+            k += pad_allies * (4 + ally_shield + type_bits)
         shield_bits = ally_shield if ally else enemy_shield
         if units[u, ALIVE] > 0.0:
             state[k] = units[u, HP] / units[u, HP_MAX]
@@ -585,6 +592,7 @@ def fill_state(
             k = _shield_type_feats(units, u, state, k + 2, shield_bits, type_bits)
         else:
             k += (4 if ally else 3) + shield_bits + type_bits
+    k += pad_enemies * (3 + enemy_shield + type_bits)
     n_actions = last_actions.shape[1]
     for i in range(n_allies):
         for a in range(n_actions):
@@ -607,8 +615,9 @@ def advance(
 @njit(cache=True)
 def observe(
     units: np.ndarray, n_allies: int, ally_shield: int, enemy_shield: int, type_bits: int,
-    width: float, height: float, masks: np.ndarray, obs: np.ndarray,
+    pad_allies: int, pad_enemies: int, width: float, height: float, masks: np.ndarray, obs: np.ndarray,
 ) -> None:
-    """Fill the action masks, then the observations (which include the attack bits)."""
+    """Fill the action masks (the attack actions of absent enemies stay 0), then the observations
+    (which include the attack bits)."""
     fill_masks(units, n_allies, width, height, masks)
-    fill_obs(units, n_allies, ally_shield, enemy_shield, type_bits, masks, obs)
+    fill_obs(units, n_allies, ally_shield, enemy_shield, type_bits, pad_allies, pad_enemies, masks, obs)

@@ -41,6 +41,10 @@ class Config(NamedTuple):
     # start jitter (see CombatEnv.reset; the positions before jitter come with the stat table)
     army_jitter: float
     unit_jitter: float
+    # absent units after each team's real ones (CombatEnv's max_allies / max_enemies; 0 in envs
+    # pickled before the padded layout)
+    pad_allies: int = 0
+    pad_enemies: int = 0
 
 
 class State(NamedTuple):
@@ -144,12 +148,12 @@ def _observe(s: State, c: Config, e: int, out: Batch, ended: bool) -> None:
     draw no agent acts any more: alive 0, only the no-op)."""
     units = s.units[e]
     K.observe(
-        units, c.n_allies, c.ally_shield_bits, c.enemy_shield_bits, c.type_bits, c.width, c.height,
-        s.masks[e], out.obs[e],
+        units, c.n_allies, c.ally_shield_bits, c.enemy_shield_bits, c.type_bits, c.pad_allies, c.pad_enemies,
+        c.width, c.height, s.masks[e], out.obs[e],
     )
     K.fill_state(
-        units, c.n_allies, c.ally_shield_bits, c.enemy_shield_bits, c.type_bits, c.width, c.height,
-        s.last_actions[e], out.state[e],
+        units, c.n_allies, c.ally_shield_bits, c.enemy_shield_bits, c.type_bits, c.pad_allies, c.pad_enemies,
+        c.width, c.height, s.last_actions[e], out.state[e],
     )
     for i in range(c.n_allies):
         live = not ended and units[i, K.ALIVE] > 0.0

@@ -7,6 +7,7 @@
     obs, infos = env.reset(seed=0)
     mask = infos["agent_0"]["action_mask"]                    # int8, 1 = legal
     env.unit_types                                             # ["stalker", "stalker", "zealot"]
+    env = combat_env("3m", max_allies=8, max_enemies=8)        # 8m's sizes: padded with absent units
 
 It keeps what makes SMAC a test of heterogeneous roles: unit types (stalker, zealot, colossus,
 marine, marauder, medivac) with their hp, shields, armour, damage, bonus damage, cooldowns and
@@ -187,6 +188,15 @@ def _resolve_map(
     return "custom", _expand(allies, "allies"), _expand(enemies, "enemies"), int(episode_limit)
 
 
+def _cap(cap: int | None, count: int, name: str, side: str) -> int:
+    """A padded team size: `cap` (at least the map's `count`), or `count` for None."""
+    if cap is None:
+        return count
+    if isinstance(cap, bool) or not isinstance(cap, (int, np.integer)) or cap < count:
+        raise ValueError(f"{name} must be an int >= the map's {count} {side}, got {cap!r}")
+    return int(cap)
+
+
 def square_block(radius: np.ndarray, x: float, y: float, facing: float) -> np.ndarray:
     """An army's start positions `(n, 2)` around (x, y), facing +x (facing=1) or -x (-1), as
     SMAClite lays out SMAC's maps: a square block of touching units, ceil(sqrt(n)) per column
@@ -219,7 +229,17 @@ class CombatEnv(ParallelEnv):
     learns that such actions do nothing. Input that is wrong rather than merely masked out
     still raises in both modes: unknown agents, actions that are not Python or numpy ints (a
     float or a bool is not one) or are out of range, and a missing action for a live agent.
-    A rejected step changes nothing."""
+    A rejected step changes nothing.
+
+    `max_allies` / `max_enemies` (None: the map's own counts, SMAC's layout) pad the layout to that
+    many allies / enemies, so that maps of one family share their sizes (3m and 8m, or 2s3z and
+    3s5z, padded to 8 and 8): each team's block of the observation and of the state gets absent
+    units after the real ones, all zeros as SMAC writes an unseen unit, the state's last actions
+    get zero rows for the absent allies, and the action space gets the attack actions of the
+    absent enemies, always masked off. Agents are still the map's real allies. The unit-type
+    one-hot keeps the map's own types (`type_names`, in the order of its bits): two maps' features
+    mean the same only where their type sets are the same (the training scripts record the types
+    and refuse a checkpoint of other ones)."""
 
     metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
 
@@ -233,6 +253,8 @@ class CombatEnv(ParallelEnv):
         render_mode: str | None = None,
         ticks_per_step: int = 8,
         illegal_action: Literal["raise", "noop"] = "raise",
+        max_allies: int | None = None,
+        max_enemies: int | None = None,
     ) -> None:
         map_name, allies, enemies, episode_limit = _resolve_map(map_name, allies, enemies, episode_limit)
         if render_mode not in (None, "rgb_array"):
@@ -250,7 +272,9 @@ class CombatEnv(ParallelEnv):
         self.unit_types = list(allies)  # ally (agent) unit type names, in agent order
         self.enemy_unit_types = list(enemies)
         self.n_allies, self.n_enemies = len(allies), len(enemies)
-        self.n_actions = K.N_ACTIONS_NO_ATTACK + self.n_enemies
+        self.max_allies = _cap(max_allies, self.n_allies, "max_allies", "allies")
+        self.max_enemies = _cap(max_enemies, self.n_enemies, "max_enemies", "enemies")
+        self.n_actions = K.N_ACTIONS_NO_ATTACK + self.max_enemies
         if any(UNIT_TYPES[t].healer for t in allies) and self.n_allies > self.n_enemies:
             raise ValueError("a medivac heals ally k with action 6+k, so there may be no more allies than enemies")
         self.possible_agents = [f"agent_{i}" for i in range(self.n_allies)]
@@ -261,17 +285,18 @@ class CombatEnv(ParallelEnv):
         # SMAC's feature sizes: one-hot unit types only when the map has more than one type,
         # a shield feature only for a team with shields (Protoss).
         map_types = sorted(set(allies) | set(enemies))  # SMAC numbers types alphabetically
+        self.type_names = map_types  # what the type one-hot's bits stand for (none with one type)
         self.type_bits = len(map_types) if len(map_types) > 1 else 0
         self.ally_shield_bits = int(any(UNIT_TYPES[t].shield > 0 for t in allies))
         self.enemy_shield_bits = int(any(UNIT_TYPES[t].shield > 0 for t in enemies))
         enemy_feats = 5 + self.enemy_shield_bits + self.type_bits
         ally_feats = 5 + self.ally_shield_bits + self.type_bits
         own_feats = 1 + self.ally_shield_bits + self.type_bits
-        self.obs_size = 4 + self.n_enemies * enemy_feats + (self.n_allies - 1) * ally_feats + own_feats
+        self.obs_size = 4 + self.max_enemies * enemy_feats + (self.max_allies - 1) * ally_feats + own_feats
         self.state_size = (
-            self.n_allies * (4 + self.ally_shield_bits + self.type_bits)
-            + self.n_enemies * (3 + self.enemy_shield_bits + self.type_bits)
-            + self.n_allies * self.n_actions
+            self.max_allies * (4 + self.ally_shield_bits + self.type_bits)
+            + self.max_enemies * (3 + self.enemy_shield_bits + self.type_bits)
+            + self.max_allies * self.n_actions
         )
         self.state_space = spaces.Box(-1.0, 1.0, (self.state_size,), np.float32)
         self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_size,), np.float32)
@@ -385,6 +410,7 @@ class CombatEnv(ParallelEnv):
         state = np.empty(self.state_size, np.float32)
         K.fill_state(
             self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits,
+            self.max_allies - self.n_allies, self.max_enemies - self.n_enemies,
             ARENA_SIZE, ARENA_SIZE, self._last_actions, state,
         )
         return state
@@ -434,6 +460,7 @@ class CombatEnv(ParallelEnv):
         obs = np.empty((self.n_allies, self.obs_size), np.float32)
         K.observe(
             self._units, self.n_allies, self.ally_shield_bits, self.enemy_shield_bits, self.type_bits,
+            self.max_allies - self.n_allies, self.max_enemies - self.n_enemies,
             ARENA_SIZE, ARENA_SIZE, masks, obs,
         )
         self._masks = masks
@@ -551,6 +578,9 @@ class CombatEnv(ParallelEnv):
         self.__dict__.update(state)
         self.__dict__.setdefault("_result", K.RUNNING)
         self.__dict__.setdefault("_view", None)
+        self.__dict__.setdefault("max_allies", self.n_allies)  # pickled before the padded layout
+        self.__dict__.setdefault("max_enemies", self.n_enemies)
+        self.__dict__.setdefault("type_names", sorted(set(self.unit_types) | set(self.enemy_unit_types)))
         for name in ("_units", "_stats"):
             table = getattr(self, name)
             if table.shape[1] < K.N_COLUMNS:

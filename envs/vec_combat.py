@@ -38,7 +38,7 @@ RESETS_PER_REFILL = 32  # the noise pool holds the start jitter of this many com
 
 class VecCombatEnv(VecEnv):
     """`num_envs` copies of the map of `env` (a `CombatEnv`, which stays untouched as the template:
-    map, episode limit, ticks per step and `illegal_action` come from it)."""
+    map, episode limit, ticks per step, `illegal_action` and the padded layout come from it)."""
 
     def __init__(self, env: CombatEnv, num_envs: int):
         if type(env) is not CombatEnv:
@@ -67,6 +67,8 @@ class VecCombatEnv(VecEnv):
             compensated_sum=sys.version_info >= (3, 12),
             army_jitter=float(combat.ARMY_JITTER),
             unit_jitter=float(combat.UNIT_JITTER),
+            pad_allies=int(env.max_allies - env.n_allies),
+            pad_enemies=int(env.max_enemies - env.n_enemies),
         )
         self._stats = env._stats.copy()
         self._noise_need = VK.noise_per_reset(n_units)

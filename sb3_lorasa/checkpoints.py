@@ -221,7 +221,7 @@ def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
     """`(actor, backbone dict)` of a run dir or checkpoint folder of either training script.
 
     The actor is rebuilt from the checkpoint's `arch` entry (env sizes, width, sharing, SePS
-    clusters), gets its saved adapters if the run reached phase 2, and is left unmerged, so the
+    clusters, agent id width), gets its saved adapters if the run reached phase 2, and is left unmerged, so the
     analyses (`sb3_lorasa.analysis.layer_norms`, `sparsity_comparison`) can see the adapters. Only
     the weights are read (`torch.load(weights_only=True)`, never the pickled envs), so checkpoints
     from anyone are safe.
@@ -238,6 +238,7 @@ def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
         arch["sharing"],
         arch.get("clusters"),
         arch.get("squash_actions", True),
+        arch.get("agent_id_width"),
     )
     if adapters:
         load_lora_state_dict(actor, adapters)

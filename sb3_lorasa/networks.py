@@ -47,6 +47,16 @@ def full_rank_layers(actor: nn.Module, rank: int, choice: str, layers: Sequence[
     return narrow if choice == "narrow" else []
 
 
+def agent_ids(n_agents: int, width: int | None = None) -> torch.Tensor:
+    """The one-hot ids `(n_agents, width)` the actor and the critic append to their inputs: width
+    None is `n_agents` (the identity), a larger width pads the one-hot with zeros, so a network
+    fits maps with up to `width` agents, and width 0 appends no id."""
+    width = n_agents if width is None else width
+    if width != 0 and width < n_agents:
+        raise ValueError(f"the agent id width ({width}) must be 0 or at least the number of agents ({n_agents})")
+    return torch.eye(n_agents, width)
+
+
 def layer_init(layer: AgentLinear, gain: float = float(np.sqrt(2))) -> AgentLinear:
     """Orthogonal weights (each group separately), zero bias: the MAPPO/CleanRL initialisation."""
     for g in range(layer.n_groups):
@@ -112,7 +122,7 @@ class RecurrentActor(nn.Module):
     Discrete actions: the head gives logits. Continuous actions: a `GaussianHead` gives the mean
     and the (state-independent) log-std of a diagonal Gaussian over the pre-squash action `u`;
     with `squash` the env receives `tanh(u)` rescaled to its bounds, else `u` clipped to them
-    (`sb3_lorasa.vec_envs.to_env_actions`).
+    (`sb3_lorasa.vec_envs.to_env_actions`). `id_width`: see `agent_ids`.
     """
 
     def __init__(
@@ -125,14 +135,15 @@ class RecurrentActor(nn.Module):
         sharing: str = "ps",
         clusters: Sequence[int] | None = None,
         squash: bool = True,
+        id_width: int | None = None,
     ) -> None:
         super().__init__()
         self.n_agents, self.action_dim, self.discrete = n_agents, action_dim, discrete
         self.squash = squash and not discrete
         self.hidden_size = hidden_size
         (n_trunk, trunk_groups), (n_head, head_groups) = group_tables(sharing, n_agents, clusters)
-        in_size = obs_dim + n_agents
-        self.register_buffer("agent_ids", torch.eye(n_agents))
+        self.register_buffer("agent_ids", agent_ids(n_agents, id_width))
+        in_size = obs_dim + self.agent_ids.shape[1]
         self.obs_norm = nn.LayerNorm(in_size)
         self.fc1 = layer_init(AgentLinear(in_size, hidden_size, n_agents, n_trunk, trunk_groups))
         self.fc2 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
@@ -188,7 +199,7 @@ class RecurrentActor(nn.Module):
         if self.compiled_forward is not None and torch.is_grad_enabled() and not torch.compiler.is_compiling():
             return self.compiled_forward(self, obs, hidden, episode_starts, agents)
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
-        x = torch.cat([obs, ids.expand(*obs.shape[:-1], self.n_agents)], dim=-1)
+        x = torch.cat([obs, ids.expand(*obs.shape[:-1], ids.shape[-1])], dim=-1)
         # Outside autograd (rollouts, evaluation), with per-agent trunk weights (NPS, SePS, adapters,
         # merged), the actor runs agent-major, (N, T, B, features): each layer is one bmm without
         # transposes, with the same values. Training keeps (T, B, N): there the weight gradients of
@@ -210,13 +221,14 @@ class RecurrentActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Centralised value function on `[global state, one-hot agent id]`, shared by all agents."""
+    """Centralised value function on `[global state, one-hot agent id]`, shared by all agents
+    (`id_width`: see `agent_ids`)."""
 
-    def __init__(self, state_dim: int, n_agents: int, hidden_size: int = 64) -> None:
+    def __init__(self, state_dim: int, n_agents: int, hidden_size: int = 64, id_width: int | None = None) -> None:
         super().__init__()
         self.n_agents = n_agents
-        self.register_buffer("agent_ids", torch.eye(n_agents))
-        in_size = state_dim + n_agents
+        self.register_buffer("agent_ids", agent_ids(n_agents, id_width))
+        in_size = state_dim + self.agent_ids.shape[1]
 
         def linear(i: int, o: int, gain: float) -> nn.Linear:
             layer = nn.Linear(i, o)
@@ -237,7 +249,7 @@ class Critic(nn.Module):
         """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`."""
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
         state = state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1])
-        return self.net(torch.cat([state, ids.expand(*state.shape[:-1], self.n_agents)], dim=-1)).squeeze(-1)
+        return self.net(torch.cat([state, ids.expand(*state.shape[:-1], ids.shape[-1])], dim=-1)).squeeze(-1)
 
 
 class ValueNormalizer:

@@ -23,7 +23,7 @@ import torch
 from sb3_lorasa.checkpoints import check_compatible, load_actor
 from sb3_lorasa.distributions import action_distribution
 from sb3_lorasa.lora import merge_lora
-from sb3_lorasa.vec_envs import EnvSpec, make_array_env, to_env_actions
+from sb3_lorasa.vec_envs import EnvSpec, env_options, make_array_env, to_env_actions
 
 __all__ = ["LoRASAPolicy", "load_policy"]
 
@@ -31,16 +31,25 @@ __all__ = ["LoRASAPolicy", "load_policy"]
 class LoRASAPolicy:
     """The merged actor of a checkpoint with the spec of the env it was trained on.
 
-    Attributes: `env_id` (the `--env` of the run), `n_agents`, `observation_space` and
+    Attributes: `env_id` (the `--env` of the run), `env_options` (its env options: a combat map's
+    padded layout, `--max-allies` / `--max-enemies`), `n_agents`, `observation_space` and
     `action_space` (those of `envs.ArrayEnv`, the env the scripts train on), `spec` (`EnvSpec`),
     `actor` (merged, in eval mode), `global_step` of the checkpoint and `device`.
     """
 
-    def __init__(self, actor: torch.nn.Module, env_id: str, global_step: int, device: torch.device | str) -> None:
+    def __init__(
+        self,
+        actor: torch.nn.Module,
+        env_id: str,
+        global_step: int,
+        device: torch.device | str,
+        env_options: dict[str, Any] | None = None,
+    ) -> None:
         self.env_id = env_id
+        self.env_options = dict(env_options or {})
         self.global_step = global_step
         self.device = torch.device(device)
-        env = make_array_env(env_id)
+        env = make_array_env(env_id, **self.env_options)
         self.spec = EnvSpec.of(env)
         self.observation_space, self.action_space = env.observation_space, env.action_space
         env.close()
@@ -50,7 +59,7 @@ class LoRASAPolicy:
 
     def make_env(self, render_mode: str | None = None) -> Any:
         """A fresh `envs.ArrayEnv` over the PettingZoo env of `env_id`, made as the scripts make it."""
-        return make_array_env(self.env_id, render_mode=render_mode)
+        return make_array_env(self.env_id, render_mode=render_mode, **self.env_options)
 
     def initial_state(self, n_envs: int | None = None) -> np.ndarray:
         """Zero GRU state: `(N, H)`, or `(n_envs, N, H)`."""
@@ -119,7 +128,8 @@ def load_policy(checkpoint: str | Path, device: torch.device | str = "cpu") -> L
     not fit its env, raises `ConfigError`.
     """
     actor, backbone = load_actor(checkpoint)
-    env_id = backbone["args"]["env"]
-    policy = LoRASAPolicy(actor, env_id, int(backbone["global_step"]), device)
+    args = backbone["args"]
+    options = env_options(args["env"], args.get("max_allies"), args.get("max_enemies"))
+    policy = LoRASAPolicy(actor, args["env"], int(backbone["global_step"]), device, options)
     check_compatible(backbone["arch"], policy.spec.meta(), f"checkpoint {str(checkpoint)!r}")
     return policy

@@ -21,21 +21,38 @@ import envs
 from sb3_lorasa.errors import ConfigError
 
 
-def make_array_env(env_id: str, render_mode: str | None = None) -> envs.ArrayEnv:
-    """`envs.ArrayEnv` over `envs.make_env(env_id)`. The actor appends agent ids itself."""
-    kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
+def make_array_env(env_id: str, render_mode: str | None = None, **options: Any) -> envs.ArrayEnv:
+    """`envs.ArrayEnv` over `envs.make_env(env_id, **options)`. The actor appends agent ids itself."""
+    kwargs: dict[str, Any] = dict(options)
+    if render_mode:
+        kwargs["render_mode"] = render_mode
     if envs.is_mamujoco(env_id):
         kwargs["agent_id"] = False
     return envs.ArrayEnv(envs.make_env(env_id, **kwargs), name=env_id)
+
+
+def env_options(env_id: str, max_allies: int | None, max_enemies: int | None) -> dict[str, int]:
+    """The env options of the scripts' `--max-allies` / `--max-enemies` (the combat maps' padded
+    layout, `envs.combat.CombatEnv`): only the flags given; ConfigError for an env that is not a
+    combat map."""
+    options = {k: v for k, v in (("max_allies", max_allies), ("max_enemies", max_enemies)) if v is not None}
+    if options and env_id not in envs.COMBAT_MAPS:
+        raise ConfigError(f"--max-allies / --max-enemies pad a combat map's layout, and {env_id!r} is not one")
+    return options
 
 
 VEC_ENV_KINDS = ("auto", "numba", "dummy", "subproc")
 
 
 def make_vec_env(
-    env_id: str, num_envs: int, seed: int, kind: str = "auto", env_fns: list[Callable[[], Any]] | None = None
+    env_id: str,
+    num_envs: int,
+    seed: int,
+    kind: str = "auto",
+    env_fns: list[Callable[[], Any]] | None = None,
+    options: dict[str, Any] | None = None,
 ) -> VecEnv:
-    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset).
+    """`num_envs` copies of the env (env i seeded `seed + i` at the first reset), made with `options`.
 
     `kind`: "numba" is `envs.vec_combat.VecCombatEnv` (combat maps only: all copies stepped in one
     compiled call, the same trajectories as "dummy"); "dummy" / "subproc" are SB3's DummyVecEnv /
@@ -44,7 +61,7 @@ def make_vec_env(
     if kind not in VEC_ENV_KINDS:
         raise ConfigError(f"unknown vec env kind {kind!r}; known: {', '.join(VEC_ENV_KINDS)}")
     if kind in ("auto", "numba") and env_fns is None:
-        combat = _combat_env(env_id)
+        combat = _combat_env(env_id, options or {})
         if combat is not None:
             from envs.vec_combat import VecCombatEnv
 
@@ -53,7 +70,7 @@ def make_vec_env(
             return vec_env
         if kind == "numba":
             raise ConfigError(f"--vec-env numba needs a combat map, and {env_id!r} is not one: use auto or dummy")
-    fns = env_fns or [lambda: make_array_env(env_id) for _ in range(num_envs)]
+    fns = env_fns or [lambda: make_array_env(env_id, **(options or {})) for _ in range(num_envs)]
     vec_env = WatchedSubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
     vec_env.seed(seed)
     return vec_env
@@ -101,14 +118,14 @@ class WatchedSubprocVecEnv(SubprocVecEnv):
             return super().reset()
 
 
-def _combat_env(env_id: str) -> Any | None:
+def _combat_env(env_id: str, options: dict[str, Any]) -> Any | None:
     """The PettingZoo env of `env_id` if it is a plain `CombatEnv` (any registered combat map), else
     None: also for a subclass or an instance with a method replaced, which the twin would ignore."""
     if envs.is_mamujoco(env_id):
         return None
     from envs.combat import CombatEnv
 
-    env = envs.make_env(env_id)
+    env = envs.make_env(env_id, **options)
     plain = type(env) is CombatEnv and not any(callable(value) for value in vars(env).values())
     return env if plain else None
 
@@ -141,14 +158,17 @@ class EnvSpec:
     action_dim: int  # discrete: number of actions; continuous: action dims per agent
     action_low: np.ndarray = field(default_factory=lambda: np.zeros(0))
     action_high: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    type_one_hot: list[str] | None = None  # combat maps: the unit types the features' one-hot stands for
 
     @classmethod
     def of(cls, env: envs.ArrayEnv) -> EnvSpec:
         obs_space = env.observation_space
         n_agents, obs_dim = obs_space["obs"].shape
         state_dim = obs_space["state"].shape[0]
+        types = getattr(env.env, "type_names", None)
+        types = None if types is None else list(types)
         if isinstance(env.action_space, spaces.MultiDiscrete):
-            return cls(n_agents, obs_dim, state_dim, True, int(env.action_space.nvec.max()))
+            return cls(n_agents, obs_dim, state_dim, True, int(env.action_space.nvec.max()), type_one_hot=types)
         return cls(
             n_agents, obs_dim, state_dim, False, env.action_space.shape[1], env.action_space.low, env.action_space.high
         )
@@ -165,6 +185,7 @@ class EnvSpec:
             "state_dim": self.state_dim,
             "discrete": self.discrete,
             "action_dim": self.action_dim,
+            **({} if self.type_one_hot is None else {"type_one_hot": self.type_one_hot}),
         }
 
 

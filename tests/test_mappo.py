@@ -153,7 +153,7 @@ def test_device_cuda_without_a_gpu_is_a_one_line_error(tmp_path):
 
 def test_checkpoint_from_another_env_is_refused(tmp_path):
     ps_dir = mappo.main(quick_args(tmp_path, COMBAT, "3m-ps", total_timesteps=200))
-    with pytest.raises(ConfigError, match="does not match: env is '3m'"):
+    with pytest.raises(ConfigError, match=r"\(trained on 3m\) does not fit 8m: obs_dim is 30 there, 80 here"):
         mappo.main(quick_args(tmp_path, "8m", "8m-lora", rank=4, pretrained=str(ps_dir)))
     with pytest.raises(ConfigError, match="no checkpoint found"):
         mappo.main(mappo.Args(eval_only=True, checkpoint=str(tmp_path / "missing")))

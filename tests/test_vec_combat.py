@@ -100,6 +100,17 @@ def test_same_trajectories_with_noop_replacement():
     assert seen["episodes"] >= 1
 
 
+@pytest.mark.parametrize("map_name, caps", [("3m", (8, 8)), ("2s3z", (8, 8)), ("MMM", (12, 12))])
+def test_same_trajectories_with_padded_layout(map_name, caps):
+    """max_allies / max_enemies (absent units padded in, their attack actions masked): shields and
+    types (2s3z), medivacs (MMM), through wins, losses and auto-resets."""
+    ref, new = _pair(3, seed=11, map_name=map_name, max_allies=caps[0], max_enemies=caps[1])
+    assert new.observation_space == ref.observation_space and new.action_space == ref.action_space
+    assert new.observation_space["obs"].shape[1] > ArrayEnv(combat_env(map_name)).observation_space["obs"].shape[1]
+    seen = _run_both(ref, new, steps=150, seed=5)
+    assert seen["episodes"] >= 3 and seen["deaths"] > 0
+
+
 def test_seeding_follows_dummy_vec_env():
     """reset() after seed(s) restarts env i from seed s + i; a reset without seed() goes on with
     each env's generator, as CombatEnv does."""

@@ -1,0 +1,230 @@
+"""Transfer across combat maps (issue 25): a PS backbone trained on a small map A, then on a bigger
+map B of its family from scratch, zero-shot, fine-tuned, or specialised with per-agent adapters.
+
+    python benchmarks/transfer.py --plan                      # the runs and an estimated wall time
+    python benchmarks/transfer.py --workers 2                 # run what is missing, print the table
+    python benchmarks/transfer.py --table-only                # the table from the runs on disk
+    python benchmarks/transfer.py --pairs 3m:8m --seeds 1 --budget-a 2000 --budget-b 2000 \\
+        --evals-per-run 2 --eval-episodes 2 --runs-dir /tmp/transfer   # a smoke run (a few minutes)
+
+For each pair A -> B (3m -> 8m, 2s3z -> 3s5z) and seed, MAPPO runs:
+    source         PS on A (`<A>__mappo__ps__<seed>__<budget>k`)
+    ps (scratch)   PS on B from scratch
+    zero-shot      the final A backbone evaluated greedily on B, without training (`--eval-only --env B`)
+    ps fine-tuned  `--rank 0 --pretrained <source>`: phase 1 on B from the A weights, all of them trained
+    ps+lora        `--rank 8 --pretrained <source>`: the A backbone frozen, one adapter per agent of B
+Every run uses the same sizes on A and B (`PAD`: both maps padded to 8 allies and 8 enemies, an agent
+id of width 8), so the A networks run on B unchanged. The critic, its optimiser and the value
+normaliser move along (`--pretrained-critic transfer`, the default).
+
+The table gives, per pair and row, over the seeds: the final eval's win rate, the mean of the last 4
+evals (the score of benchmarks/reproduce.py), the env steps on B until an eval first reached a win
+rate of 0.8 (the mean over the seeds that reached it, with how many did) and the trainable actor
+parameters per agent (PS rows: the shared network, which every agent trains; PS+LoRA: one agent's
+adapters). Evals: 32 episodes every budget / 20 steps, as in the reproduce grids.
+
+Why not a grid of benchmarks/reproduce.py: its pairing (`Method.base`) starts a LoRA run from a
+switch checkpoint of a base run on the same env, and its cells are training runs with eval curves; a
+run on B from a run on A and a zero-shot eval are neither. Each training run here is a grid.py `Cell`
+(its folder name, its legs, resumed where it stopped, skipped once it reached its budget); a zero-shot
+result is a JSON file beside the runs, also kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grid  # noqa: E402  (benchmarks/grid.py)
+from grid import Cell, Method  # noqa: E402
+from report import score  # noqa: E402
+from reproduce import SPS, START_S  # noqa: E402
+
+import envs  # noqa: E402
+
+PAIRS = (("3m", "8m"), ("2s3z", "3s5z"))
+PAD = ("--max-allies", "8", "--max-enemies", "8", "--agent-id-width", "8")
+BUDGETS = {"3m": 200_000, "8m": 200_000, "2s3z": 200_000, "3s5z": 300_000}  # the main grid's where it has them
+ROWS = ("ps (scratch)", "zero-shot", "ps fine-tuned", "ps+lora")
+WIN = 0.8
+EVALS_PER_RUN, EVAL_EPISODES = 20, 32
+SCRIPT = grid.ROOT / "algos" / "mappo_lora.py"
+
+
+class Runs:
+    """The runs of one pair and seed: `cells` (training runs by row, "source" the A run) and the
+    zero-shot result's file."""
+
+    def __init__(self, runs_dir: Path, pair: tuple[str, str], seed: int, budgets: dict[str, int], evals: int) -> None:
+        a, b = pair
+        self.pair, self.seed = pair, seed
+
+        def cell(env: str, method: str, flags: tuple[str, ...] = ()) -> Cell:
+            budget = budgets[env]
+            return Cell(runs_dir, "mappo", env, method, seed, budget, [method], {method: Method((*PAD, *flags))},
+                        eval_interval=max(budget // evals, 1))
+
+        source = cell(a, "ps")
+        from_a = ("--pretrained", str(source.path))
+        self.cells = {
+            "source": source,
+            "ps (scratch)": cell(b, "ps"),
+            "ps fine-tuned": cell(b, f"ps-ft-from-{a}", ("--rank", "0", *from_a)),
+            "ps+lora": cell(b, f"ps+lora-from-{a}", ("--rank", "8", *from_a)),
+        }
+        self.zero_shot = runs_dir / f"{b}__mappo__zero-shot-from-{a}__{seed}.json"
+
+
+def train(cell: Cell, runs_dir: Path, extra: list[str]) -> bool:
+    """Bring a training run to its budget (grid.py: skipped if it is there, resumed if it stopped)."""
+    if cell.final() is not None:
+        return True
+    flags = ["--eval-interval", str(cell.eval_interval), *extra]
+    ok = grid.run_cell(cell, runs_dir, flags, runs_dir / f"{cell.path.name}.log")
+    print(f"{'done' if ok else 'FAILED'}: {cell.path.name}", flush=True)
+    return ok
+
+
+def evaluate_zero_shot(runs: Runs, extra: list[str]) -> bool:
+    """The final A backbone on B (`--eval-only --env B`), kept as {metric: value} in its JSON file."""
+    if runs.zero_shot.exists():
+        return True
+    source = runs.cells["source"]
+    cmd = [sys.executable, str(SCRIPT), "--eval-only", "--checkpoint", str(source.path), "--env", runs.pair[1],
+           "--seed", str(runs.seed), *extra]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    line = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
+    if done.returncode != 0 or not line.startswith("eval ("):
+        print(f"FAILED: zero-shot {runs.zero_shot.name}: {done.stderr.strip() or line}", flush=True)
+        return False
+    result = {key: float(value) for key, value in (part.split() for part in line.split("): ", 1)[1].split(", "))}
+    runs.zero_shot.write_text(json.dumps(result, indent=1))
+    print(f"done: {runs.zero_shot.name}", flush=True)
+    return True
+
+
+def run_pair_seed(runs: Runs, runs_dir: Path, extra: list[str]) -> bool:
+    """The source run, then what starts from it (the scratch run goes on its own)."""
+    if not train(runs.cells["source"], runs_dir, extra):
+        return False
+    ok = evaluate_zero_shot(runs, extra[:2])  # --eval-episodes
+    return all([train(runs.cells[row], runs_dir, extra) for row in ("ps fine-tuned", "ps+lora")]) and ok
+
+
+def steps_to(curve: list[dict[str, float]], level: float) -> float | None:
+    """The env step of the first eval at or above `level`, None if none was."""
+    return next((row["step"] for row in curve if row["win_rate"] >= level), None)
+
+
+def trainable_per_agent(cell: Cell, env: str) -> float | None:
+    """The run's last logged trainable actor parameters, per agent for adapters (see the docstring)."""
+    logged = []
+    for path in sorted(cell.path.glob("progress*.csv")):
+        with open(path) as f:
+            logged += [float(r["params/actor_trainable"]) for r in csv.DictReader(f) if r.get("params/actor_trainable")]
+    if not logged:
+        return None
+    return logged[-1] / len(envs.make_env(env).possible_agents) if "lora" in cell.method else logged[-1]
+
+
+def results(runs: Runs, row: str) -> dict[str, float | None] | None:
+    """{final, score, steps, params} of one row of one pair and seed, None until it is done."""
+    if row == "zero-shot":
+        if not runs.zero_shot.exists():
+            return None
+        win = json.loads(runs.zero_shot.read_text())["win_rate"]
+        return {"final": win, "score": win, "steps": 0.0 if win >= WIN else None, "params": 0.0}
+    cell = runs.cells[row]
+    if cell.final() is None:
+        return None
+    curve = cell.curve()
+    return {"final": curve[-1]["win_rate"], "score": score([r["win_rate"] for r in curve]),
+            "steps": steps_to(curve, WIN), "params": trainable_per_agent(cell, cell.env)}
+
+
+def table(all_runs: list[Runs]) -> str:
+    lines = [f"| A -> B | row | seeds | final win rate | mean of last 4 evals | steps on B to {WIN} | "
+             "trainable actor params per agent |", "|---|---|---|---|---|---|---|"]
+    for pair in dict.fromkeys(r.pair for r in all_runs):
+        for row in ROWS:
+            done = [res for r in all_runs if r.pair == pair and (res := results(r, row)) is not None]
+            if not done:
+                lines.append(f"| {pair[0]} -> {pair[1]} | {row} | 0 | | | | |")
+                continue
+            reached = [d["steps"] for d in done if d["steps"] is not None]
+            steps = f"{np.mean(reached):.0f} ({len(reached)}/{len(done)})" if reached else f"- (0/{len(done)})"
+            params = done[-1]["params"]
+            lines.append(
+                f"| {pair[0]} -> {pair[1]} | {row} | {len(done)} | {np.mean([d['final'] for d in done]):.2f} | "
+                f"{np.mean([d['score'] for d in done]):.2f} | {steps} | {'' if params is None else f'{params:.0f}'} |"
+            )
+    return "\n".join(lines)
+
+
+def plan(all_runs: list[Runs], workers: int, episodes: int) -> str:
+    """The runs not done yet and an estimate of their wall time (reproduce.py's `SPS` and start-up)."""
+    seconds, todo = 0.0, []
+    for runs in all_runs:
+        for cell in runs.cells.values():
+            if cell.final() is None:
+                todo.append(cell.path.name)
+                evals = cell.budget / cell.eval_interval * episodes * 100  # env steps of the evals
+                seconds += cell.budget / SPS.get(cell.env, 1000) + evals / 3000 + START_S
+        if not runs.zero_shot.exists():
+            todo.append(runs.zero_shot.name)
+            seconds += START_S + episodes * 100 / 3000
+    hours = seconds / 3600
+    names = "\n".join(f"  {name}" for name in todo) or "  nothing"
+    total = sum(len(r.cells) + 1 for r in all_runs)
+    return (f"{total} runs, {total - len(todo)} done; to do:\n{names}\nabout {hours:.1f} worker-hours: "
+            f"{hours / workers:.1f} h on {workers} workers")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", nargs="+", default=[f"{a}:{b}" for a, b in PAIRS], help="A:B map pairs")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--budget-a", type=int, help="env steps of the runs on A (default: BUDGETS)")
+    parser.add_argument("--budget-b", type=int, help="env steps of the runs on B (default: BUDGETS)")
+    parser.add_argument("--evals-per-run", type=int, default=EVALS_PER_RUN)
+    parser.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
+    parser.add_argument("--extra-flags", default="", help="flags for every training run (--extra-flags=--num-envs=16)")
+    parser.add_argument("--runs-dir", type=Path, default=Path("runs/transfer"))
+    parser.add_argument("--workers", type=int, default=2, help="runs at once, each on one torch thread")
+    parser.add_argument("--plan", action="store_true", help="print the runs and the estimated wall time, run nothing")
+    parser.add_argument("--table-only", action="store_true", help="print the table of the runs on disk, run nothing")
+    opts = parser.parse_args()
+    pairs = [tuple(p.split(":")) for p in opts.pairs]
+    for pair in pairs:
+        if len(pair) != 2 or not set(pair) <= set(envs.COMBAT_MAPS):
+            parser.error(f"--pairs: expected A:B of combat maps, got {':'.join(pair)}")
+    all_runs = []
+    for a, b in pairs:
+        budgets = {a: opts.budget_a or BUDGETS.get(a, 200_000), b: opts.budget_b or BUDGETS.get(b, 200_000)}
+        all_runs += [Runs(opts.runs_dir, (a, b), seed, budgets, opts.evals_per_run) for seed in opts.seeds]
+    if opts.plan:
+        print(plan(all_runs, opts.workers, opts.eval_episodes))
+        return
+    if not opts.table_only:
+        opts.runs_dir.mkdir(parents=True, exist_ok=True)
+        extra = ["--eval-episodes", str(opts.eval_episodes), *shlex.split(opts.extra_flags)]
+        with ThreadPoolExecutor(opts.workers) as pool:  # the long chains first
+            jobs = [pool.submit(run_pair_seed, runs, opts.runs_dir, extra) for runs in all_runs]
+            jobs += [pool.submit(train, runs.cells["ps (scratch)"], opts.runs_dir, extra) for runs in all_runs]
+            failed = sum(not job.result() for job in jobs)
+        if failed:
+            print(f"{failed} jobs failed; see the logs in {opts.runs_dir}", file=sys.stderr)
+    print(table(all_runs))
+
+
+if __name__ == "__main__":
+    main()
