@@ -38,6 +38,7 @@ nav:
       - A2PO: algorithms/a2po.md
   - Flag reference: flags.md
   - Library: library.md
+  - Transfer across maps: transfer.md
   - Environments:
       - MaMuJoCo: envs/mamujoco.md
       - Combat maps: envs/combat.md
