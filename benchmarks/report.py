@@ -15,7 +15,8 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     inference_ms.png      actor inference per env step (8 envs): PS, NPS, PS+LoRA with adapters, merged
     ablation_*.png        score against rank / switch point / adapted layers / phase-2 options, where the grid has them
     phase2.md             the phase-2 ablation: per-seed scores, IQM, P(row > PS), final entropy (where run)
-    phase2_entropy.png    the policy entropy at each eval, PS against the phase-2 rows (where run)
+    switch.md             the same for the switch points (where run: the switch and decisive grids)
+    phase2_entropy.png    the policy entropy at each eval, PS against the phase-2 and switch rows (where run)
     policy_<env>.png      one PS+LoRA actor: Wasserstein distances between agents, sparsity, layer norms
 
 `python benchmarks/report.py --check docs/benchmarks` recomputes the tables of every folder there that
@@ -216,15 +217,16 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
     return "\n".join(lines)
 
 
-def phase2_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str]) -> str:
-    """The phase-2 ablation: per env, PS continued and each phase-2 row (`{label: method}`) with its
-    per-seed scores, IQM [95% CI], P(row > PS) and the policy entropy at the last eval (mean over seeds)."""
+def rows_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], header: str = "phase 2") -> str:
+    """Rows against PS (the phase-2 ablation, the switch points): per env, PS continued and each row
+    (`{label: method}`) with its per-seed scores, IQM [95% CI], P(row > PS) and the policy entropy at
+    the last eval (mean over seeds)."""
     by_key = scores(runs)
     entropy: dict = defaultdict(list)
     for run in runs:
         if run.meta.get("entropy"):
             entropy[run.algo, run.env, run.method].append(run.meta["entropy"][-1][1])
-    lines = ["| algo / env | phase 2 | seeds' scores | IQM score [95% CI] | P(row > PS) [95% CI] | final entropy |",
+    lines = [f"| algo / env | {header} | seeds' scores | IQM score [95% CI] | P(row > PS) [95% CI] | final entropy |",
              "|---|---|---|---|---|---:|"]
     for key, by_method in sorted(by_key.items()):
         present = [(label, m) for label, m in rows.items() if m in by_method]
@@ -282,8 +284,11 @@ def make_tables(runs: list[Run], reps: int, ablations: dict[str, dict]) -> tuple
     """The aggregate and the markdown tables of a grid: {file name: text}."""
     agg = aggregate(runs, reps)
     tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
-    if phase2 := phase2_table(runs, agg, reps, ablations["phase2"]):
+    if phase2 := rows_table(runs, agg, reps, ablations["phase2"]):
         tables["phase2.md"] = phase2
+    switches = {f"PS+LoRA, switch at {s}": m for s, m in ablations["switch"].items()}
+    if switch := rows_table(runs, agg, reps, switches, header="switch"):
+        tables["switch.md"] = switch
     return agg, tables
 
 
@@ -546,7 +551,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
                *(plot_ablation(agg, list(methods), list(methods.values()), label, out / f"ablation_{name}.png",
                                log_x=name == "ranks")
                  for (name, methods), label in zip(ablations.items(), ABLATION_LABELS, strict=True)),
-               plot_entropy(runs, list(ablations["phase2"].values()), out / "phase2_entropy.png")]
+               plot_entropy(runs, [*ablations["phase2"].values(), *ablations["switch"].values()],
+                            out / "phase2_entropy.png")]
     inference_png, inference_table = plot_inference(sorted({run.env for run in runs}), out / "inference_ms.png",
                                                       inference_rounds)
     (out / "inference.md").write_text(inference_table + "\n")
