@@ -27,7 +27,7 @@ import envs
 from sb3_lorasa.checkpoints import load_actor
 from sb3_lorasa.evaluation import policy_step
 from sb3_lorasa.lora import AgentLinear, add_lora, agent_layers, count_parameters, merge_lora
-from sb3_lorasa.networks import RecurrentActor
+from sb3_lorasa.networks import ACTOR_LAYERS, RecurrentActor, full_rank_layers
 from sb3_lorasa.vec_envs import EnvSpec, make_array_env
 
 __all__ = [
@@ -250,8 +250,9 @@ def action_distances(
 # ----------------------------------------------------------------------------------------------
 # Parameter counts (the paper's Figure 3 (1))
 # ----------------------------------------------------------------------------------------------
-def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tuple[int, int]]:
-    """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor."""
+def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int], full_rank: str = "narrow") -> dict[str, tuple[int, int]]:
+    """(total, trainable) actor parameters per method; LoRA rows count the phase-2 actor as MAPPO's
+    default builds it (`full_rank`: `--lora-full-rank`; a full-rank delta counts the out x in it stores)."""
     sizes = {}
     for method, sharing, lora in [
         ("PS", "ps", False),
@@ -263,6 +264,6 @@ def actor_sizes(spec: EnvSpec, rank: int, clusters: list[int]) -> dict[str, tupl
     ]:
         actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete, 64, sharing, clusters)
         if lora:
-            add_lora(actor, rank)
+            add_lora(actor, rank, full_rank=full_rank_layers(actor, rank, full_rank, ACTOR_LAYERS))
         sizes[method] = (count_parameters(actor), count_parameters(actor, trainable_only=True))
     return sizes

@@ -157,3 +157,17 @@ def test_per_dim_log_probs_sum_to_the_joint_log_prob():
     dims = action_log_probs(mean, log_std, None, actions, per_dim=True)
     assert dims.shape == (4, N, ACT)
     torch.testing.assert_close(dims.sum(-1), action_log_probs(mean, log_std, None, actions))
+
+
+def test_figure_3_counts_follow_the_default_phase_2():
+    """`actor_sizes` (the parameter table, paper Figure 3) counts MAPPO's default phase 2: on a
+    2-agent, 3-action MuJoCo actor the std (1 -> 3) and the mean head (64 -> 3) store full-rank
+    deltas, 3 + 192 numbers per agent instead of the rank-8 products' 8 (1 + 3) + 8 (64 + 3)."""
+    from sb3_lorasa.analysis import actor_sizes
+    from sb3_lorasa.vec_envs import EnvSpec
+
+    spec = EnvSpec(2, 17, 34, False, 3)  # n_agents, obs, state, discrete, actions
+    low, full = actor_sizes(spec, 8, [0, 1], "none"), actor_sizes(spec, 8, [0, 1], "narrow")
+    per_agent = (8 * (1 + 3) + 8 * (64 + 3)) - (1 * 3 + 64 * 3)
+    assert low["PS+LoRA"][1] - full["PS+LoRA"][1] == 2 * per_agent
+    assert low["PS"] == full["PS"] and low["NPS"] == full["NPS"]
