@@ -58,10 +58,10 @@ that reach a competent PS policy within that: 2s3z 200k (a PS seed had 0.7 wins 
 step; PS reaches about 500 at 500k, so Walker is the least converged of the four and its verdicts
 the weakest). That is about 12-15 k worker-seconds of training plus about 3 k of evals: 2.1-2.5 h
 on 2 workers (`--plan` said 2.2 h; that grid took 2 h 9 min). With MTL, SePS and SePS+LoRA
-added (SePS on the envs with 3+ agents) the main grid has 110 cells, and `--plan` says 4.2 h. The ablations run 3 seeds on one env
-each: ranks on 2s3z, layers on halfcheetah2x3, the switch on walker3x2 and 2s3z. `--plan` prints
-the estimate of any grid from `SPS`; rerun it with the throughput issue's speedups and raise the
-budgets to fill the same time.
+added (SePS on the envs with 3+ agents) the main grid has 110 cells, and `--plan` says 4.2 h.
+The ablations run 3 seeds on one env each: ranks on 2s3z, layers on halfcheetah2x3, the switch on
+walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
+throughput issue's speedups and raise the budgets to fill the same time.
 """
 
 from __future__ import annotations
@@ -427,6 +427,13 @@ def check_slurm(partition: str | None, minutes: int) -> str | None:
     return None
 
 
+def run_seconds(env: str, steps: float, eval_interval: int, episodes: int, legs: int = 1, cost: float = 1.0) -> float:
+    """Estimated worker-seconds of one training run: `steps` env steps at `SPS` (times `cost`), its
+    evals (`episodes` every `eval_interval` steps, about 3000 env steps/s) and `legs` process start-ups."""
+    eval_steps = steps / eval_interval * episodes * (1000 if envs.is_mamujoco(env) else 100)
+    return steps * cost / SPS.get(env, 1000) + eval_steps / 3000 + legs * START_S
+
+
 def plan(cells: list[GridCell], workers: int) -> str:
     """The cells and an estimated wall time from `SPS` (training, evals, process start-ups) of those
     not finished yet."""
@@ -437,12 +444,11 @@ def plan(cells: list[GridCell], workers: int) -> str:
         if cell.base is not None and cell.switch == "auto":
             steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
         cost = 1.05 if "nps" in cell.method else 1.0
-        if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo (docs/benchmarks.md)
-            cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0
+        if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo
+            cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0  # (docs/benchmarks.md)
         episodes = int(cell.extra[cell.extra.index("--eval-episodes") + 1])
-        eval_steps = steps / cell.eval_interval * episodes * (1000 if envs.is_mamujoco(cell.env) else 100)
         legs = 1 + len(cell.keeps) + (cell.budget // (2 * cell.eval_interval) if "auto" in cell.keeps else 0)
-        seconds += steps * cost / SPS.get(cell.env, 1000) + eval_steps / 3000 + legs * START_S
+        seconds += run_seconds(cell.env, steps, cell.eval_interval, episodes, legs, cost)
     hours = seconds / 3600
     return (f"{len(cells)} cells, {len(cells) - len(todo)} finished; the rest about {hours:.1f} worker-hours: "
             f"{hours / workers:.1f} h on {workers} workers")
@@ -460,8 +466,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, help="episodes per eval (default: 32 combat, 10 MaMuJoCo)")
     parser.add_argument("--extra-flags", default="", help="flags for every run (--extra-flags=--num-envs=16)")
     parser.add_argument("--runs-dir", type=Path, help="default: runs/reproduce/<grid>")
-    parser.add_argument("--out", type=Path, help="figures, tables, claims and merged JSON (default: docs/benchmarks/<grid>, "
-                        "which the docs pages include)")
+    parser.add_argument("--out", type=Path, help="figures, tables, claims and merged JSON "
+                        "(default: docs/benchmarks/<grid>, which the docs pages include)")
     parser.add_argument("--launcher", choices=["local", "slurm"], default="local")
     parser.add_argument("--workers", type=int, default=2, help="local: cells at once, each on one torch thread")
     parser.add_argument("--partition", help="slurm: partition")

@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py)
 from grid import Cell, Method  # noqa: E402
 from report import score  # noqa: E402
-from reproduce import SPS, START_S  # noqa: E402
+from reproduce import START_S, run_seconds  # noqa: E402
 
 import envs  # noqa: E402
 
@@ -177,8 +177,7 @@ def plan(all_runs: list[Runs], workers: int, episodes: int) -> str:
         for cell in runs.cells.values():
             if cell.final() is None:
                 todo.append(cell.path.name)
-                evals = cell.budget / cell.eval_interval * episodes * 100  # env steps of the evals
-                seconds += cell.budget / SPS.get(cell.env, 1000) + evals / 3000 + START_S
+                seconds += run_seconds(cell.env, cell.budget, cell.eval_interval, episodes)
         if not runs.zero_shot.exists():
             todo.append(runs.zero_shot.name)
             seconds += START_S + episodes * 100 / 3000
