@@ -13,6 +13,8 @@ For each pair A -> B (3m -> 8m, 2s3z -> 3s5z) and seed, MAPPO runs:
     zero-shot      the final A backbone evaluated greedily on B, without training (`--eval-only --env B`)
     ps fine-tuned  `--rank 0 --pretrained <source>`: phase 1 on B from the A weights, all of them trained
     ps+lora        `--rank 8 --pretrained <source>`: the A backbone frozen, one adapter per agent of B
+    ps+lora, fresh critic   the same with `--pretrained-critic fresh`: a new critic, optimiser and
+                   value normaliser on B (the row that measures the `--pretrained-critic` default)
 Every run uses the same sizes on A and B (`PAD`: both maps padded to 8 allies and 8 enemies, an agent
 id of width 8), so the A networks run on B unchanged. The critic, its optimiser and the value
 normaliser move along (`--pretrained-critic transfer`, the default).
@@ -54,7 +56,7 @@ import envs  # noqa: E402
 PAIRS = (("3m", "8m"), ("2s3z", "3s5z"))
 PAD = ("--max-allies", "8", "--max-enemies", "8", "--agent-id-width", "8")
 BUDGETS = {"3m": 200_000, "8m": 200_000, "2s3z": 200_000, "3s5z": 300_000}  # the main grid's where it has them
-ROWS = ("ps (scratch)", "zero-shot", "ps fine-tuned", "ps+lora")
+ROWS = ("ps (scratch)", "zero-shot", "ps fine-tuned", "ps+lora", "ps+lora, fresh critic")
 WIN = 0.8
 EVALS_PER_RUN, EVAL_EPISODES = 20, 32
 SCRIPT = grid.ROOT / "algos" / "mappo_lora.py"
@@ -80,6 +82,8 @@ class Runs:
             "ps (scratch)": cell(b, "ps"),
             "ps fine-tuned": cell(b, f"ps-ft-from-{a}", ("--rank", "0", *from_a)),
             "ps+lora": cell(b, f"ps+lora-from-{a}", ("--rank", "8", *from_a)),
+            "ps+lora, fresh critic": cell(b, f"ps+lora-fresh-critic-from-{a}",
+                                          ("--rank", "8", *from_a, "--pretrained-critic", "fresh")),
         }
         self.zero_shot = runs_dir / f"{b}__mappo__zero-shot-from-{a}__{seed}.json"
 
@@ -117,7 +121,8 @@ def run_pair_seed(runs: Runs, runs_dir: Path, extra: list[str]) -> bool:
     if not train(runs.cells["source"], runs_dir, extra):
         return False
     ok = evaluate_zero_shot(runs, extra[:2])  # --eval-episodes
-    return all([train(runs.cells[row], runs_dir, extra) for row in ("ps fine-tuned", "ps+lora")]) and ok
+    rows = ("ps fine-tuned", "ps+lora", "ps+lora, fresh critic")
+    return all([train(runs.cells[row], runs_dir, extra) for row in rows]) and ok
 
 
 def steps_to(curve: list[dict[str, float]], level: float) -> float | None:
