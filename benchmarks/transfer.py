@@ -2,10 +2,11 @@
 map B of its family from scratch, zero-shot, fine-tuned, or specialised with per-agent adapters.
 
     python benchmarks/transfer.py --plan                      # the runs and an estimated wall time
-    python benchmarks/transfer.py --workers 2                 # run what is missing, print the table
-    python benchmarks/transfer.py --table-only                # the table from the runs on disk
+    python benchmarks/transfer.py --workers 2                 # run what is missing, write the results
+    python benchmarks/transfer.py --table-only                # the results from the runs on disk
+    python benchmarks/transfer.py --check                     # is docs/benchmarks/transfer/table.md fresh? (CI)
     python benchmarks/transfer.py --pairs 3m:8m --seeds 1 --budget-a 2000 --budget-b 2000 \\
-        --evals-per-run 2 --eval-episodes 2 --runs-dir /tmp/transfer   # a smoke run (a few minutes)
+        --evals-per-run 2 --eval-episodes 2 --runs-dir /tmp/transfer --out /tmp/transfer/out  # smoke run
 
 For each pair A -> B (3m -> 8m, 2s3z -> 3s5z) and seed, MAPPO runs:
     source         PS on A (`<A>__mappo__ps__<seed>__<budget>k`)
@@ -19,11 +20,14 @@ Every run uses the same sizes on A and B (`PAD`: both maps padded to 8 allies an
 id of width 8), so the A networks run on B unchanged. The critic, its optimiser and the value
 normaliser move along (`--pretrained-critic transfer`, the default).
 
-The table gives, per pair and row, over the seeds: the final eval's win rate, the mean of the last 4
-evals (the score of benchmarks/reproduce.py), the env steps on B until an eval first reached a win
-rate of 0.8 (the mean over the seeds that reached it, with how many did) and the trainable actor
-parameters per agent (PS rows: the shared network, which every agent trains; PS+LoRA: one agent's
-adapters). Evals: 32 episodes every budget / 20 steps, as in the reproduce grids.
+Results go to `--out` (docs/benchmarks/transfer): `transfer.json` (every finished row's eval curve on
+B, what the rest is computed from), `table.md` and `curves.png` (win rate on B against env steps on B,
+IQM over the seeds with its 95% CI). The table gives, per pair and row: the score (the mean of the
+last 4 evals, as in benchmarks/reproduce.py) as an IQM over the seeds with its 95% CI, P(row > PS
+from scratch) with its CI, the env steps on B until an eval first reached a win rate of 0.8 (the
+mean over the seeds that reached it, with how many did) and the trainable actor parameters per agent
+(PS rows: the shared network, which every agent trains; PS+LoRA: one agent's adapters). Evals: 32
+episodes every budget / 20 steps, as in the reproduce grids.
 
 Why not a grid of benchmarks/reproduce.py: its pairing (`Method.base`) starts a LoRA run from a
 switch checkpoint of a base run on the same env, and its cells are training runs with eval curves; a
@@ -48,7 +52,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py)
 from grid import Cell, Method  # noqa: E402
-from report import score  # noqa: E402
+import report  # noqa: E402  (benchmarks/report.py)
 from reproduce import START_S, run_seconds  # noqa: E402
 
 import envs  # noqa: E402
@@ -59,6 +63,9 @@ BUDGETS = {"3m": 200_000, "8m": 200_000, "2s3z": 200_000, "3s5z": 300_000}  # th
 ROWS = ("ps (scratch)", "zero-shot", "ps fine-tuned", "ps+lora", "ps+lora, fresh critic")
 WIN = 0.8
 EVALS_PER_RUN, EVAL_EPISODES = 20, 32
+OUT = grid.ROOT / "docs" / "benchmarks" / "transfer"
+RECORD = "transfer.json"  # not runs.json: report.py --check reads those as reproduce grids
+REPS = 20_000  # bootstrap resamples of the CIs, as reproduce.py's
 SCRIPT = grid.ROOT / "algos" / "mappo_lora.py"
 
 
@@ -141,38 +148,106 @@ def trainable_per_agent(cell: Cell, env: str) -> float | None:
     return logged[-1] / len(envs.make_env(env).possible_agents) if "lora" in cell.method else logged[-1]
 
 
-def results(runs: Runs, row: str) -> dict[str, float | None] | None:
-    """{final, score, steps, params} of one row of one pair and seed, None until it is done."""
-    if row == "zero-shot":
-        if not runs.zero_shot.exists():
-            return None
-        win = json.loads(runs.zero_shot.read_text())["win_rate"]
-        return {"final": win, "score": win, "steps": 0.0 if win >= WIN else None, "params": 0.0}
-    cell = runs.cells[row]
-    if cell.final() is None:
-        return None
-    curve = cell.curve()
-    return {"final": curve[-1]["win_rate"], "score": score([r["win_rate"] for r in curve]),
-            "steps": steps_to(curve, WIN), "params": trainable_per_agent(cell, cell.env)}
-
-
-def table(all_runs: list[Runs]) -> str:
-    lines = [f"| A -> B | row | seeds | final win rate | mean of last 4 evals | steps on B to {WIN} | "
-             "trainable actor params per agent |", "|---|---|---|---|---|---|---|"]
-    for pair in dict.fromkeys(r.pair for r in all_runs):
+def record(all_runs: list[Runs]) -> list[dict]:
+    """Every finished row of every pair and seed: its eval curve on B and its trainable parameters
+    per agent (zero-shot: one eval at step 0, nothing trained). What the table and the figure read."""
+    out = []
+    for runs in all_runs:
+        a, b = runs.pair
         for row in ROWS:
-            done = [res for r in all_runs if r.pair == pair and (res := results(r, row)) is not None]
-            if not done:
-                lines.append(f"| {pair[0]} -> {pair[1]} | {row} | 0 | | | | |")
+            entry = {"a": a, "b": b, "row": row, "seed": runs.seed}
+            if row == "zero-shot":
+                if runs.zero_shot.exists():
+                    win = json.loads(runs.zero_shot.read_text())["win_rate"]
+                    out.append({**entry, "steps": [0], "win_rate": [win], "params": 0, "eval_interval": 1})
                 continue
-            reached = [d["steps"] for d in done if d["steps"] is not None]
-            steps = f"{np.mean(reached):.0f} ({len(reached)}/{len(done)})" if reached else f"- (0/{len(done)})"
-            params = done[-1]["params"]
-            lines.append(
-                f"| {pair[0]} -> {pair[1]} | {row} | {len(done)} | {np.mean([d['final'] for d in done]):.2f} | "
-                f"{np.mean([d['score'] for d in done]):.2f} | {steps} | {'' if params is None else f'{params:.0f}'} |"
-            )
+            cell = runs.cells[row]
+            if cell.final() is None:
+                continue
+            curve = cell.curve()
+            out.append({**entry, "steps": [r["step"] for r in curve], "win_rate": [r["win_rate"] for r in curve],
+                        "params": trainable_per_agent(cell, cell.env), "eval_interval": cell.eval_interval})
+    return out
+
+
+def as_runs(entries: list[dict]) -> list[report.Run]:
+    """The entries as report.py's runs: one "env" per pair ("3m -> 8m"), one "method" per row."""
+    return [report.Run("mappo", f"{e['a']} -> {e['b']}", e["row"], e["seed"], np.array(e["steps"]),
+                       np.array(e["win_rate"]), {"metric": "win_rate", "eval_interval": e["eval_interval"]})
+            for e in entries]
+
+
+def steps_to_win(entries: list[dict], budget: int) -> str:
+    """The mean env steps on B to the first eval at WIN over the seeds that got there, with how many did."""
+    reached = [step for e in entries if (step := steps_to(
+        [{"step": s, "win_rate": w} for s, w in zip(e["steps"], e["win_rate"], strict=True)], WIN)) is not None]
+    mean = f"{np.mean(reached) / 1e3:.0f}k" if reached else f"> {budget / 1e3:.0f}k"
+    return f"{mean} ({len(reached)}/{len(entries)})"
+
+
+def table(entries: list[dict], reps: int) -> str:
+    """Per pair and row: the score's IQM with its 95% CI, P(row > PS from scratch), the steps to WIN
+    and the trainable actor parameters per agent."""
+    agg = report.aggregate(as_runs(entries), reps)
+    lines = [f"| A -> B | row | seeds | score: IQM [95% CI] | P(row > scratch) | steps on B to {WIN} | "
+             "trainable actor params per agent |", "|---|---|---|---|---|---|---|"]
+    for pair in dict.fromkeys((e["a"], e["b"]) for e in entries):
+        env = f"{pair[0]} -> {pair[1]}"
+        of_pair = [e for e in entries if (e["a"], e["b"]) == pair]
+        budget = max(max(e["steps"]) for e in of_pair)
+
+        def by_seed(row: str) -> dict[int, dict]:
+            return {e["seed"]: e for e in of_pair if e["row"] == row}
+
+        for row in ROWS:
+            done = by_seed(row)
+            if not done:
+                continue
+            scratch, p = by_seed("ps (scratch)"), ""
+            common = sorted(set(done) & set(scratch))
+            if row != "ps (scratch)" and len(common) > 1:
+                x, y = (np.array([report.score(d[s]["win_rate"]) for s in common]) for d in (done, scratch))
+                p = report.fmt(report.improvement(x, y, reps))
+            params = list(done.values())[-1]["params"]
+            lines.append(f"| {env} | {row} | {len(done)} | {report.fmt(agg['mappo', env][row]['iqm'])} | {p} | "
+                         f"{steps_to_win(list(done.values()), budget)} | {'' if params is None else f'{params:.0f}'} |")
     return "\n".join(lines)
+
+
+def plot(entries: list[dict], reps: int, path: Path) -> Path:
+    """Win rate on B against env steps on B, IQM over the seeds with its 95% CI; zero-shot dashed."""
+    plt = report._pyplot()
+    trained = report.curves(as_runs([e for e in entries if e["row"] != "zero-shot"]), reps)
+    pairs = list(dict.fromkeys(f"{e['a']} -> {e['b']}" for e in entries))
+    fig, axes = report._panels(plt, len(pairs))
+    for ax, env in zip(axes, pairs, strict=True):
+        for row, (steps, iqm, lo, hi) in trained.get(("mappo", env), {}).items():
+            (line,) = ax.plot(steps / 1e3, iqm, label=row)
+            ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
+        zero = [e["win_rate"][0] for e in entries if f"{e['a']} -> {e['b']}" == env and e["row"] == "zero-shot"]
+        if zero:
+            ax.axhline(float(np.mean(zero)), color="grey", linestyle="--", label="zero-shot (mean)")
+        ax.axhline(WIN, color="black", linewidth=0.5)
+        ax.set(title=env, xlabel="env steps on B (k)", ylabel="greedy eval win rate (IQM, 95% CI)", ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return report._save(fig, path)
+
+
+def write(entries: list[dict], reps: int, out: Path) -> None:
+    """The record, the table and the figure of the benchmark into `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RECORD).write_text(json.dumps({"reps": reps, "entries": entries}) + "\n")
+    (out / "table.md").write_text(table(entries, reps) + "\n")
+    plot(entries, reps, out / "curves.png")
+
+
+def stale(out: Path) -> str | None:
+    """A line if `out`'s table differs from what its record gives now (CI), None if it is fresh."""
+    saved = json.loads((out / RECORD).read_text())
+    if (out / "table.md").read_text() != table(saved["entries"], saved["reps"]) + "\n":
+        return f"{out / 'table.md'} is stale: regenerate it with python benchmarks/transfer.py --table-only"
+    return None
 
 
 def plan(all_runs: list[Runs], workers: int, episodes: int) -> str:
@@ -205,8 +280,14 @@ def main() -> None:
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/transfer"))
     parser.add_argument("--workers", type=int, default=2, help="runs at once, each on one torch thread")
     parser.add_argument("--plan", action="store_true", help="print the runs and the estimated wall time, run nothing")
-    parser.add_argument("--table-only", action="store_true", help="print the table of the runs on disk, run nothing")
+    parser.add_argument("--table-only", action="store_true", help="the table and figure of the runs on disk, run nothing")
+    parser.add_argument("--out", type=Path, default=OUT, help="where the record, table.md and curves.png go")
+    parser.add_argument("--check", action="store_true", help="exit 1 if --out's table differs from its record (CI)")
     opts = parser.parse_args()
+    if opts.check:
+        problem = stale(opts.out)
+        print(problem or f"{opts.out / 'table.md'} is up to date")
+        sys.exit(1 if problem else 0)
     pairs = [tuple(p.split(":")) for p in opts.pairs]
     for pair in pairs:
         if len(pair) != 2 or not set(pair) <= set(envs.COMBAT_MAPS):
@@ -227,7 +308,13 @@ def main() -> None:
             failed = sum(not job.result() for job in jobs)
         if failed:
             print(f"{failed} jobs failed; see the logs in {opts.runs_dir}", file=sys.stderr)
-    print(table(all_runs))
+    entries = record(all_runs)
+    if not entries:
+        print(f"no finished runs in {opts.runs_dir}")
+        return
+    write(entries, REPS, opts.out)
+    print(table(entries, REPS))
+    print(f"wrote {opts.out}/{{{RECORD}, table.md, curves.png}}")
 
 
 if __name__ == "__main__":
