@@ -51,8 +51,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py)
-from grid import Cell, Method  # noqa: E402
 import report  # noqa: E402  (benchmarks/report.py)
+from grid import Cell, Method  # noqa: E402
 from reproduce import START_S, run_seconds  # noqa: E402
 
 import envs  # noqa: E402
@@ -177,11 +177,11 @@ def as_runs(entries: list[dict]) -> list[report.Run]:
             for e in entries]
 
 
-def steps_to_win(entries: list[dict], budget: int) -> str:
+def steps_to_win(entries: list[dict]) -> str:
     """The mean env steps on B to the first eval at WIN over the seeds that got there, with how many did."""
     reached = [step for e in entries if (step := steps_to(
         [{"step": s, "win_rate": w} for s, w in zip(e["steps"], e["win_rate"], strict=True)], WIN)) is not None]
-    mean = f"{np.mean(reached) / 1e3:.0f}k" if reached else f"> {budget / 1e3:.0f}k"
+    mean = f"{np.mean(reached) / 1e3:.0f}k" if reached else "never"
     return f"{mean} ({len(reached)}/{len(entries)})"
 
 
@@ -194,23 +194,19 @@ def table(entries: list[dict], reps: int) -> str:
     for pair in dict.fromkeys((e["a"], e["b"]) for e in entries):
         env = f"{pair[0]} -> {pair[1]}"
         of_pair = [e for e in entries if (e["a"], e["b"]) == pair]
-        budget = max(max(e["steps"]) for e in of_pair)
-
-        def by_seed(row: str) -> dict[int, dict]:
-            return {e["seed"]: e for e in of_pair if e["row"] == row}
-
+        scratch = {e["seed"]: e for e in of_pair if e["row"] == "ps (scratch)"}
         for row in ROWS:
-            done = by_seed(row)
+            done = {e["seed"]: e for e in of_pair if e["row"] == row}
             if not done:
                 continue
-            scratch, p = by_seed("ps (scratch)"), ""
+            p = ""
             common = sorted(set(done) & set(scratch))
             if row != "ps (scratch)" and len(common) > 1:
                 x, y = (np.array([report.score(d[s]["win_rate"]) for s in common]) for d in (done, scratch))
                 p = report.fmt(report.improvement(x, y, reps))
             params = list(done.values())[-1]["params"]
             lines.append(f"| {env} | {row} | {len(done)} | {report.fmt(agg['mappo', env][row]['iqm'])} | {p} | "
-                         f"{steps_to_win(list(done.values()), budget)} | {'' if params is None else f'{params:.0f}'} |")
+                         f"{steps_to_win(list(done.values()))} | {'' if params is None else f'{params:.0f}'} |")
     return "\n".join(lines)
 
 
@@ -280,7 +276,7 @@ def main() -> None:
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/transfer"))
     parser.add_argument("--workers", type=int, default=2, help="runs at once, each on one torch thread")
     parser.add_argument("--plan", action="store_true", help="print the runs and the estimated wall time, run nothing")
-    parser.add_argument("--table-only", action="store_true", help="the table and figure of the runs on disk, run nothing")
+    parser.add_argument("--table-only", action="store_true", help="write the results of the runs on disk, run nothing")
     parser.add_argument("--out", type=Path, default=OUT, help="where the record, table.md and curves.png go")
     parser.add_argument("--check", action="store_true", help="exit 1 if --out's table differs from its record (CI)")
     opts = parser.parse_args()

@@ -292,7 +292,7 @@ def test_transfer_benchmark_table_figure_and_check(tmp_path):
     rows = {line.split(" | ")[1]: line.split(" | ") for line in (tmp_path / "table.md").read_text().splitlines()[2:]}
     assert rows["ps (scratch)"][5] == "50k (2/3)" and rows["ps+lora"][5] == "20k (3/3)"
     assert rows["ps+lora"][4].startswith("1.00 [") and rows["ps (scratch)"][4] == ""
-    assert rows["zero-shot"][5] == "> 50k (0/3)" and rows["zero-shot"][3].startswith("0.20 [")
+    assert rows["zero-shot"][5] == "never (0/3)" and rows["zero-shot"][3].startswith("0.20 [")
     assert rows["ps+lora"][6] == "4000 |" and (tmp_path / "curves.png").stat().st_size > 0
     check = [sys.executable, str(ROOT / "benchmarks" / "transfer.py"), "--check", "--out", str(tmp_path)]
     assert subprocess.run(check, capture_output=True, cwd=ROOT).returncode == 0
