@@ -58,9 +58,20 @@ from reproduce import START_S, run_seconds  # noqa: E402
 import envs  # noqa: E402
 
 PAIRS = (("3m", "8m"), ("2s3z", "3s5z"))
-PAD = ("--max-allies", "8", "--max-enemies", "8", "--agent-id-width", "8")
+CAPS = ("--max-allies", "8", "--max-enemies", "8")
+ID, NO_ID = ("--agent-id-width", "8"), ("--agent-id-width", "0")
 BUDGETS = {"3m": 200_000, "8m": 200_000, "2s3z": 200_000, "3s5z": 300_000}  # the main grid's where it has them
-ROWS = ("ps (scratch)", "zero-shot", "ps fine-tuned", "ps+lora", "ps+lora, fresh critic")
+# Each row and the source run it starts from (None: from scratch).
+SOURCE_OF = {
+    "ps (scratch)": None,
+    "zero-shot": "source",
+    "ps fine-tuned": "source",
+    "ps+lora, transferred critic": "source",
+    "ps+lora, fresh critic": "source",
+    "zero-shot, no id": "source, no id",
+    "ps+lora, fresh critic, no id": "source, no id",
+}
+ROWS = tuple(SOURCE_OF)
 WIN = 0.8
 EVALS_PER_RUN, EVAL_EPISODES = 20, 32
 OUT = grid.ROOT / "docs" / "benchmarks" / "transfer"
@@ -70,29 +81,33 @@ SCRIPT = grid.ROOT / "algos" / "mappo_lora.py"
 
 
 class Runs:
-    """The runs of one pair and seed: `cells` (training runs by row, "source" the A run) and the
-    zero-shot result's file."""
+    """The runs of one pair and seed: `cells` (training runs by row, and the A runs "source" and
+    "source, no id") and `zero_shot` (the result file of each zero-shot row)."""
 
     def __init__(self, runs_dir: Path, pair: tuple[str, str], seed: int, budgets: dict[str, int], evals: int) -> None:
         a, b = pair
         self.pair, self.seed = pair, seed
 
-        def cell(env: str, method: str, flags: tuple[str, ...] = ()) -> Cell:
+        def cell(env: str, method: str, flags: tuple[str, ...] = (), id_flags: tuple[str, ...] = ID) -> Cell:
             budget = budgets[env]
-            return Cell(runs_dir, "mappo", env, method, seed, budget, [method], {method: Method((*PAD, *flags))},
-                        eval_interval=max(budget // evals, 1))
+            return Cell(runs_dir, "mappo", env, method, seed, budget, [method],
+                        {method: Method((*CAPS, *id_flags, *flags))}, eval_interval=max(budget // evals, 1))
 
-        source = cell(a, "ps")
-        from_a = ("--pretrained", str(source.path))
+        source, source_no_id = cell(a, "ps"), cell(a, "ps-noid", id_flags=NO_ID)
+        from_a, from_a_no_id = ("--pretrained", str(source.path)), ("--pretrained", str(source_no_id.path))
+        transferred, fresh = ("--pretrained-critic", "transfer"), ("--pretrained-critic", "fresh")
         self.cells = {
             "source": source,
+            "source, no id": source_no_id,
             "ps (scratch)": cell(b, "ps"),
-            "ps fine-tuned": cell(b, f"ps-ft-from-{a}", ("--rank", "0", *from_a)),
-            "ps+lora": cell(b, f"ps+lora-from-{a}", ("--rank", "8", *from_a)),
-            "ps+lora, fresh critic": cell(b, f"ps+lora-fresh-critic-from-{a}",
-                                          ("--rank", "8", *from_a, "--pretrained-critic", "fresh")),
+            "ps fine-tuned": cell(b, f"ps-ft-from-{a}", ("--rank", "0", *from_a, *transferred)),
+            "ps+lora, transferred critic": cell(b, f"ps+lora-from-{a}", ("--rank", "8", *from_a, *transferred)),
+            "ps+lora, fresh critic": cell(b, f"ps+lora-fresh-critic-from-{a}", ("--rank", "8", *from_a, *fresh)),
+            "ps+lora, fresh critic, no id": cell(b, f"ps+lora-fresh-critic-noid-from-{a}",
+                                                 ("--rank", "8", *from_a_no_id, *fresh), id_flags=NO_ID),
         }
-        self.zero_shot = runs_dir / f"{b}__mappo__zero-shot-from-{a}__{seed}.json"
+        self.zero_shot = {"zero-shot": runs_dir / f"{b}__mappo__zero-shot-from-{a}__{seed}.json",
+                          "zero-shot, no id": runs_dir / f"{b}__mappo__zero-shot-noid-from-{a}__{seed}.json"}
 
 
 def train(cell: Cell, runs_dir: Path, extra: list[str]) -> bool:
@@ -105,31 +120,38 @@ def train(cell: Cell, runs_dir: Path, extra: list[str]) -> bool:
     return ok
 
 
-def evaluate_zero_shot(runs: Runs, extra: list[str]) -> bool:
+def evaluate_zero_shot(runs: Runs, row: str, extra: list[str]) -> bool:
     """The final A backbone on B (`--eval-only --env B`), kept as {metric: value} in its JSON file."""
-    if runs.zero_shot.exists():
+    path = runs.zero_shot[row]
+    if path.exists():
         return True
-    source = runs.cells["source"]
+    source = runs.cells[SOURCE_OF[row]]
     cmd = [sys.executable, str(SCRIPT), "--eval-only", "--checkpoint", str(source.path), "--env", runs.pair[1],
            "--seed", str(runs.seed), *extra]
     done = subprocess.run(cmd, capture_output=True, text=True)
     line = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
     if done.returncode != 0 or not line.startswith("eval ("):
-        print(f"FAILED: zero-shot {runs.zero_shot.name}: {done.stderr.strip() or line}", flush=True)
+        print(f"FAILED: zero-shot {path.name}: {done.stderr.strip() or line}", flush=True)
         return False
     result = {key: float(value) for key, value in (part.split() for part in line.split("): ", 1)[1].split(", "))}
-    runs.zero_shot.write_text(json.dumps(result, indent=1))
-    print(f"done: {runs.zero_shot.name}", flush=True)
+    path.write_text(json.dumps(result, indent=1))
+    print(f"done: {path.name}", flush=True)
     return True
 
 
-def run_pair_seed(runs: Runs, runs_dir: Path, extra: list[str]) -> bool:
-    """The source run, then what starts from it (the scratch run goes on its own)."""
-    if not train(runs.cells["source"], runs_dir, extra):
-        return False
-    ok = evaluate_zero_shot(runs, extra[:2])  # --eval-episodes
-    rows = ("ps fine-tuned", "ps+lora", "ps+lora, fresh critic")
-    return all([train(runs.cells[row], runs_dir, extra) for row in rows]) and ok
+def run_pair_seed(runs: Runs, runs_dir: Path, extra: list[str], rows: list[str]) -> bool:
+    """Each source run that `rows` start from, then those rows (the scratch run goes on its own)."""
+    ok = True
+    for source in dict.fromkeys(SOURCE_OF[row] for row in rows if SOURCE_OF[row]):
+        if not train(runs.cells[source], runs_dir, extra):
+            ok = False
+            continue
+        for row in (r for r in rows if SOURCE_OF[r] == source):
+            if row in runs.zero_shot:
+                ok = evaluate_zero_shot(runs, row, extra[:2]) and ok  # extra[:2]: --eval-episodes
+            else:
+                ok = train(runs.cells[row], runs_dir, extra) and ok
+    return ok
 
 
 def steps_to(curve: list[dict[str, float]], level: float) -> float | None:
@@ -156,9 +178,9 @@ def record(all_runs: list[Runs]) -> list[dict]:
         a, b = runs.pair
         for row in ROWS:
             entry = {"a": a, "b": b, "row": row, "seed": runs.seed}
-            if row == "zero-shot":
-                if runs.zero_shot.exists():
-                    win = json.loads(runs.zero_shot.read_text())["win_rate"]
+            if row in runs.zero_shot:
+                if runs.zero_shot[row].exists():
+                    win = json.loads(runs.zero_shot[row].read_text())["win_rate"]
                     out.append({**entry, "steps": [0], "win_rate": [win], "params": 0, "eval_interval": 1})
                 continue
             cell = runs.cells[row]
@@ -211,18 +233,19 @@ def table(entries: list[dict], reps: int) -> str:
 
 
 def plot(entries: list[dict], reps: int, path: Path) -> Path:
-    """Win rate on B against env steps on B, IQM over the seeds with its 95% CI; zero-shot dashed."""
+    """Win rate on B against env steps on B, IQM over the seeds with its 95% CI; zero-shot as grey lines."""
     plt = report._pyplot()
-    trained = report.curves(as_runs([e for e in entries if e["row"] != "zero-shot"]), reps)
+    trained = report.curves(as_runs([e for e in entries if not e["row"].startswith("zero-shot")]), reps)
     pairs = list(dict.fromkeys(f"{e['a']} -> {e['b']}" for e in entries))
     fig, axes = report._panels(plt, len(pairs))
     for ax, env in zip(axes, pairs, strict=True):
         for row, (steps, iqm, lo, hi) in trained.get(("mappo", env), {}).items():
             (line,) = ax.plot(steps / 1e3, iqm, label=row)
             ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
-        zero = [e["win_rate"][0] for e in entries if f"{e['a']} -> {e['b']}" == env and e["row"] == "zero-shot"]
-        if zero:
-            ax.axhline(float(np.mean(zero)), color="grey", linestyle="--", label="zero-shot (mean)")
+        for row, style in (("zero-shot", "--"), ("zero-shot, no id", ":")):
+            zero = [e["win_rate"][0] for e in entries if f"{e['a']} -> {e['b']}" == env and e["row"] == row]
+            if zero:
+                ax.axhline(float(np.mean(zero)), color="grey", linestyle=style, label=f"{row} (mean)")
         ax.axhline(WIN, color="black", linewidth=0.5)
         ax.set(title=env, xlabel="env steps on B (k)", ylabel="greedy eval win rate (IQM, 95% CI)", ylim=(-0.02, 1.02))
         ax.grid(alpha=0.3)
@@ -254,12 +277,13 @@ def plan(all_runs: list[Runs], workers: int, episodes: int) -> str:
             if cell.final() is None:
                 todo.append(cell.path.name)
                 seconds += run_seconds(cell.env, cell.budget, cell.eval_interval, episodes)
-        if not runs.zero_shot.exists():
-            todo.append(runs.zero_shot.name)
-            seconds += START_S + episodes * 100 / 3000
+        for path in runs.zero_shot.values():
+            if not path.exists():
+                todo.append(path.name)
+                seconds += START_S + episodes * 100 / 3000
     hours = seconds / 3600
     names = "\n".join(f"  {name}" for name in todo) or "  nothing"
-    total = sum(len(r.cells) + 1 for r in all_runs)
+    total = sum(len(r.cells) + len(r.zero_shot) for r in all_runs)
     return (f"{total} runs, {total - len(todo)} done; to do:\n{names}\nabout {hours:.1f} worker-hours: "
             f"{hours / workers:.1f} h on {workers} workers")
 
@@ -268,6 +292,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", nargs="+", default=[f"{a}:{b}" for a, b in PAIRS], help="A:B map pairs")
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS), metavar="ROW",
+                        help=f"the rows to run (with the source runs they need); default all: {', '.join(ROWS)}")
     parser.add_argument("--budget-a", type=int, help="env steps of the runs on A (default: BUDGETS)")
     parser.add_argument("--budget-b", type=int, help="env steps of the runs on B (default: BUDGETS)")
     parser.add_argument("--evals-per-run", type=int, default=EVALS_PER_RUN)
@@ -299,8 +325,9 @@ def main() -> None:
         opts.runs_dir.mkdir(parents=True, exist_ok=True)
         extra = ["--eval-episodes", str(opts.eval_episodes), *shlex.split(opts.extra_flags)]
         with ThreadPoolExecutor(opts.workers) as pool:  # the long chains first
-            jobs = [pool.submit(run_pair_seed, runs, opts.runs_dir, extra) for runs in all_runs]
-            jobs += [pool.submit(train, runs.cells["ps (scratch)"], opts.runs_dir, extra) for runs in all_runs]
+            jobs = [pool.submit(run_pair_seed, runs, opts.runs_dir, extra, opts.rows) for runs in all_runs]
+            if "ps (scratch)" in opts.rows:
+                jobs += [pool.submit(train, runs.cells["ps (scratch)"], opts.runs_dir, extra) for runs in all_runs]
             failed = sum(not job.result() for job in jobs)
         if failed:
             print(f"{failed} jobs failed; see the logs in {opts.runs_dir}", file=sys.stderr)

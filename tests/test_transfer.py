@@ -266,8 +266,8 @@ def test_transfer_benchmark_plan(tmp_path):
                            str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
-    assert lines[0] == "36 runs, 0 done; to do:" and "  8m__mappo__ps+lora-from-3m__1__200k" in lines
-    assert "  8m__mappo__ps+lora-fresh-critic-from-3m__1__200k" in lines
+    assert lines[0] == "54 runs, 0 done; to do:" and "  8m__mappo__ps+lora-from-3m__1__200k" in lines
+    assert "  8m__mappo__ps+lora-fresh-critic-noid-from-3m__1__200k" in lines and "  3m__mappo__ps-noid__1__200k" in lines
     assert "  3s5z__mappo__zero-shot-from-2s3z__3.json" in lines and lines[-1].endswith("h on 2 workers")
     assert not any(tmp_path.iterdir())
 
@@ -287,13 +287,13 @@ def test_transfer_benchmark_table_figure_and_check(tmp_path):
     for seed in (1, 2, 3):
         entries.append(entry("ps (scratch)", seed, [0.0, 0.2, 0.5, 0.7, 0.9 if seed < 3 else 0.7], 40_000))
         entries.append(entry("zero-shot", seed, [0.1 * seed], 0))
-        entries.append(entry("ps+lora", seed, [0.5, 0.85, 0.9, 0.95, 1.0], 4_000))
+        entries.append(entry("ps+lora, fresh critic", seed, [0.5, 0.85, 0.9, 0.95, 1.0], 4_000))
     bench.write(entries, 200, tmp_path)
     rows = {line.split(" | ")[1]: line.split(" | ") for line in (tmp_path / "table.md").read_text().splitlines()[2:]}
-    assert rows["ps (scratch)"][5] == "50k (2/3)" and rows["ps+lora"][5] == "20k (3/3)"
-    assert rows["ps+lora"][4].startswith("1.00 [") and rows["ps (scratch)"][4] == ""
+    assert rows["ps (scratch)"][5] == "50k (2/3)" and rows["ps+lora, fresh critic"][5] == "20k (3/3)"
+    assert rows["ps+lora, fresh critic"][4].startswith("1.00 [") and rows["ps (scratch)"][4] == ""
     assert rows["zero-shot"][5] == "never (0/3)" and rows["zero-shot"][3].startswith("0.20 [")
-    assert rows["ps+lora"][6] == "4000 |" and (tmp_path / "curves.png").stat().st_size > 0
+    assert rows["ps+lora, fresh critic"][6] == "4000 |" and (tmp_path / "curves.png").stat().st_size > 0
     check = [sys.executable, str(ROOT / "benchmarks" / "transfer.py"), "--check", "--out", str(tmp_path)]
     assert subprocess.run(check, capture_output=True, cwd=ROOT).returncode == 0
     (tmp_path / "table.md").write_text("edited\n")
