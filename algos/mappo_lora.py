@@ -210,6 +210,9 @@ class Args:
     another combat map with the same observation, state and action sizes and agent id width (see
     --max-allies, --max-enemies, --agent-id-width; --sharing ps only): every agent there starts from
     the shared policy (with --rank > 0, with a fresh adapter of its own)"""
+    # Measured across maps (benchmarks/transfer.py, 3 seeds, PS+LoRA score): fresh beats transfer on
+    # 3m -> 8m on every seed (0.48 / 0.59 / 0.30 against 0.36 / 0.48 / 0.19) and loses on 2s3z -> 3s5z
+    # (0.70 / 0.70 / 0.15 against 0.60 / 0.72 / 0.75); neither wins on both, so transfer stays.
     pretrained_critic: Literal["transfer", "fresh"] = "transfer"
     """with --pretrained: transfer loads its critic, the critic's optimiser and the value normaliser;
     fresh starts them anew"""

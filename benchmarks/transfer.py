@@ -8,17 +8,19 @@ map B of its family from scratch, zero-shot, fine-tuned, or specialised with per
     python benchmarks/transfer.py --pairs 3m:8m --seeds 1 --budget-a 2000 --budget-b 2000 \\
         --evals-per-run 2 --eval-episodes 2 --runs-dir /tmp/transfer --out /tmp/transfer/out  # smoke run
 
-For each pair A -> B (3m -> 8m, 2s3z -> 3s5z) and seed, MAPPO runs:
+For each pair A -> B (3m -> 8m, 2s3z -> 3s5z) and seed, MAPPO runs (the rows of `SOURCE_OF`):
     source         PS on A (`<A>__mappo__ps__<seed>__<budget>k`)
     ps (scratch)   PS on B from scratch
     zero-shot      the final A backbone evaluated greedily on B, without training (`--eval-only --env B`)
     ps fine-tuned  `--rank 0 --pretrained <source>`: phase 1 on B from the A weights, all of them trained
-    ps+lora        `--rank 8 --pretrained <source>`: the A backbone frozen, one adapter per agent of B
-    ps+lora, fresh critic   the same with `--pretrained-critic fresh`: a new critic, optimiser and
-                   value normaliser on B (the row that measures the `--pretrained-critic` default)
-Every run uses the same sizes on A and B (`PAD`: both maps padded to 8 allies and 8 enemies, an agent
-id of width 8), so the A networks run on B unchanged. The critic, its optimiser and the value
-normaliser move along (`--pretrained-critic transfer`, the default).
+    ps+lora, transferred critic / fresh critic
+                   `--rank 8 --pretrained <source>`: the A backbone frozen, one adapter per agent of B;
+                   the critic, its optimiser and value normaliser moved along or new
+                   (`--pretrained-critic transfer|fresh`: the rows behind that flag's default)
+    source, no id  PS on A with `--agent-id-width 0`, then its zero-shot and PS+LoRA (fresh critic) rows:
+                   the issue's question of a fixed-width id against the unit features alone
+Every run uses the same sizes on A and B (`CAPS`: both maps padded to 8 allies and 8 enemies; an
+agent id 8 wide unless "no id"), so the A networks run on B unchanged.
 
 Results go to `--out` (docs/benchmarks/transfer): `transfer.json` (every finished row's eval curve on
 B, what the rest is computed from), `table.md` and `curves.png` (win rate on B against env steps on B,
