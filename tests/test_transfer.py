@@ -267,7 +267,8 @@ def test_transfer_benchmark_plan(tmp_path):
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
     assert lines[0] == "54 runs, 0 done; to do:" and "  8m__mappo__ps+lora-from-3m__1__200k" in lines
-    assert "  8m__mappo__ps+lora-fresh-critic-noid-from-3m__1__200k" in lines and "  3m__mappo__ps-noid__1__200k" in lines
+    assert "  8m__mappo__ps+lora-fresh-critic-noid-from-3m__1__200k" in lines
+    assert "  3m__mappo__ps-noid__1__200k" in lines
     assert "  3s5z__mappo__zero-shot-from-2s3z__3.json" in lines and lines[-1].endswith("h on 2 workers")
     assert not any(tmp_path.iterdir())
 
