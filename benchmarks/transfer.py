@@ -74,6 +74,7 @@ SOURCE_OF = {
     "ps+lora, fresh critic, no id": "source, no id",
 }
 ROWS = tuple(SOURCE_OF)
+ZERO_SHOT_STYLE = {"zero-shot": "--", "zero-shot, no id": ":"}  # the rows evaluated, not trained; their line
 WIN = 0.8
 EVALS_PER_RUN, EVAL_EPISODES = 20, 32
 OUT = grid.ROOT / "docs" / "benchmarks" / "transfer"
@@ -156,9 +157,9 @@ def run_pair_seed(runs: Runs, runs_dir: Path, extra: list[str], rows: list[str])
     return ok
 
 
-def steps_to(curve: list[dict[str, float]], level: float) -> float | None:
+def steps_to(steps: list[float], wins: list[float], level: float) -> float | None:
     """The env step of the first eval at or above `level`, None if none was."""
-    return next((row["step"] for row in curve if row["win_rate"] >= level), None)
+    return next((step for step, win in zip(steps, wins, strict=True) if win >= level), None)
 
 
 def trainable_per_agent(cell: Cell, env: str) -> float | None:
@@ -203,8 +204,7 @@ def as_runs(entries: list[dict]) -> list[report.Run]:
 
 def steps_to_win(entries: list[dict]) -> str:
     """The mean env steps on B to the first eval at WIN over the seeds that got there, with how many did."""
-    reached = [step for e in entries if (step := steps_to(
-        [{"step": s, "win_rate": w} for s, w in zip(e["steps"], e["win_rate"], strict=True)], WIN)) is not None]
+    reached = [step for e in entries if (step := steps_to(e["steps"], e["win_rate"], WIN)) is not None]
     mean = f"{np.mean(reached) / 1e3:.0f}k" if reached else "never"
     return f"{mean} ({len(reached)}/{len(entries)})"
 
@@ -237,14 +237,14 @@ def table(entries: list[dict], reps: int) -> str:
 def plot(entries: list[dict], reps: int, path: Path) -> Path:
     """Win rate on B against env steps on B, IQM over the seeds with its 95% CI; zero-shot as grey lines."""
     plt = report._pyplot()
-    trained = report.curves(as_runs([e for e in entries if not e["row"].startswith("zero-shot")]), reps)
+    trained = report.curves(as_runs([e for e in entries if e["row"] not in ZERO_SHOT_STYLE]), reps)
     pairs = list(dict.fromkeys(f"{e['a']} -> {e['b']}" for e in entries))
     fig, axes = report._panels(plt, len(pairs))
     for ax, env in zip(axes, pairs, strict=True):
         for row, (steps, iqm, lo, hi) in trained.get(("mappo", env), {}).items():
             (line,) = ax.plot(steps / 1e3, iqm, label=row)
             ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
-        for row, style in (("zero-shot", "--"), ("zero-shot, no id", ":")):
+        for row, style in ZERO_SHOT_STYLE.items():
             zero = [e["win_rate"][0] for e in entries if f"{e['a']} -> {e['b']}" == env and e["row"] == row]
             if zero:
                 ax.axhline(float(np.mean(zero)), color="grey", linestyle=style, label=f"{row} (mean)")
