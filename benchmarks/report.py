@@ -84,10 +84,16 @@ def load(cells) -> tuple[list[Run], dict]:
         rows = [v for k, v in steps.items() if k.startswith("step_")]
         runs.append(Run(cell.algo, cell.env, cell.method, cell.seed, np.array([r["step_count"] for r in rows]),
                         np.array([np.mean(r[key]) for r in rows]), meta))
+        merge_into(merged, record)
+    return runs, merged
+
+
+def merge_into(merged: dict, record: dict) -> None:
+    """Add a marl-eval record (family -> env -> algorithm -> seed -> steps) to `merged`."""
+    for family, tasks in record.items():
         for env, by_algo in tasks.items():
             for algo, by_seed in by_algo.items():
                 merged.setdefault(family, {}).setdefault(env, {}).setdefault(algo, {}).update(by_seed)
-    return runs, merged
 
 
 def _interval(score_dict: dict, func, reps: int) -> dict[str, tuple]:
@@ -201,6 +207,8 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
             note = f"; trainable actor parameters {ratio:.2f}x NPS's"
             compare("PS+LoRA is close to NPS with fewer parameters", key, [("ps+lora", "nps")],
                     (lambda p, r=ratio: close(p) if r < 1 else "not reproduced"), note)
+        compare("PS+LoRA is close to MTL", key, [("ps+lora", "mtl")], close)
+        compare("SePS+LoRA beats SePS", key, [("seps+lora", "seps")], beats)
         ranks = [m for r, m in ablations["ranks"].items() if r != 8]
         compare("r = 8 is a good default (close to every other rank)", key, [("ps+lora", m) for m in ranks], close)
         switches = ablations["switch"]
@@ -532,10 +540,14 @@ def plot_policy(checkpoint: Path, env: str, path: Path, episodes: int = 3) -> Pa
 
 
 def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episodes: int = 5,
-           inference_rounds: int = 3) -> None:
+           inference_rounds: int = 3, reused: tuple[list[Run], dict] = ([], {})) -> None:
     """Aggregate the finished cells of a grid into `out` and print the tables (`ablations`: see `claims`);
-    `policy_episodes` 0 skips the policy figures; `inference_rounds` rounds time each actor."""
+    `policy_episodes` 0 skips the policy figures; `inference_rounds` rounds time each actor; `reused`:
+    runs and their marl-eval record taken from an earlier record (`reproduce.py --reuse`)."""
     runs, merged = load(cells)
+    order = {(c.algo, c.env, c.method, c.seed): i for i, c in enumerate(cells)}  # the grid's order, for the tables
+    runs = sorted(runs + reused[0], key=lambda r: order.get((r.algo, r.env, r.method, r.seed), len(order)))
+    merge_into(merged, reused[1])
     if not runs:
         print("no finished cells yet")
         return

@@ -10,6 +10,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
+    python benchmarks/reproduce.py --grid main --reuse docs/benchmarks/main   # only the cells not yet published
 
 The paper's full grid (12M env steps, 5 seeds) on a Slurm cluster, one job per cell in job arrays:
 
@@ -44,8 +45,8 @@ All cells merge into `<out>/marl_eval.json` (`--out`, by default docs/benchmarks
 include).
 
 Aggregation (benchmarks/report.py): per env and method, the IQM and mean of the scores over seeds
-with 95% stratified-bootstrap CIs (rliable), the probability of improvement of PS+LoRA over PS and
-over NPS, learning curves (IQM and CI per eval step) and the claims table with a verdict each.
+with 95% stratified-bootstrap CIs (rliable), the probability of improvement of PS+LoRA over PS, NPS
+and MTL and of SePS+LoRA over SePS, learning curves (IQM and CI per eval step) and the claims table with a verdict each.
 
 Sizing of the main grid (about 2.5 h of wall time on the 2-core machine, 2 workers). Measured MAPPO
 PS training SPS on one thread (8 envs, machine at load 4-5, so unloaded it is about 1.4x higher):
@@ -208,6 +209,11 @@ def grid_cells(runs_dir: Path, g: Grid) -> list[GridCell]:
 
 
 # ---- One cell: train, then write its results ------------------------------------------------------------
+def family_of(env: str) -> str:
+    """The env family, the top level of a marl-eval record."""
+    return "mamujoco" if envs.is_mamujoco(env) else "combat"
+
+
 def write_results(cell: GridCell) -> None:
     """`marl_eval.json` (marl-eval's layout) and `cell.json` (what the figures need besides) in the run folder."""
     curve = cell.curve()
@@ -216,8 +222,7 @@ def write_results(cell: GridCell) -> None:
              for i, row in enumerate(curve)}
     key = "return" if metric(cell.env) == "episodic_return" else "win_rate"
     steps["absolute_metrics"] = {key: [score([row[metric(cell.env)] for row in curve])]}
-    family = "mamujoco" if envs.is_mamujoco(cell.env) else "combat"
-    record = {family: {cell.env: {f"{cell.algo}_{cell.method}": {f"seed_{cell.seed}": steps}}}}
+    record = {family_of(cell.env): {cell.env: {f"{cell.algo}_{cell.method}": {f"seed_{cell.seed}": steps}}}}
     (cell.path / "marl_eval.json").write_text(json.dumps(record, indent=1))
     rows = []
     for path in sorted(cell.path.glob("progress*.csv")):
@@ -235,6 +240,31 @@ def write_results(cell: GridCell) -> None:
             "actor_trainable": trainable[-1] if trainable else None,
             "median_sps": statistics.median(sps) if sps else None}
     (cell.path / "cell.json").write_text(json.dumps(meta, indent=1))
+
+
+def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
+    """The runs of a published grid folder that are cells of this grid with the same budget and eval
+    interval, and their marl-eval record; a cell that has finished on disk here is not taken from it."""
+    import report  # benchmarks/report.py
+
+    try:
+        runs, _, _ = report.load_record(folder / report.RECORD)
+        merged = json.loads((folder / "marl_eval.json").read_text())
+    except (OSError, ValueError, KeyError) as err:
+        sys.exit(f"error: --reuse {folder}: not a grid's results folder with runs.json and marl_eval.json ({err})")
+    wanted = {(c.algo, c.env, c.method, c.seed): c for c in cells if c.final() is None}
+    runs = [r for r in runs if (cell := wanted.get((r.algo, r.env, r.method, r.seed))) is not None
+            and (r.meta["budget"], r.meta["eval_interval"]) == (cell.budget, cell.eval_interval)]
+    # A paired LoRA cell that runs here needs its base run's switch checkpoint, so that base runs too.
+    taken = {(r.algo, r.env, r.method, r.seed) for r in runs}
+    key_of = {c.path: key for key, c in wanted.items()}
+    bases = {key_of.get(c.base) for key, c in wanted.items() if key not in taken and c.base is not None}
+    runs = [r for r in runs if (r.algo, r.env, r.method, r.seed) not in bases]
+    record: dict = {}
+    for r in runs:
+        family, algo, seed = family_of(r.env), f"{r.algo}_{r.method}", f"seed_{r.seed}"
+        report.merge_into(record, {family: {r.env: {algo: {seed: merged[family][r.env][algo][seed]}}}})
+    return runs, record
 
 
 def run_cell(cell: GridCell) -> bool:
@@ -479,6 +509,10 @@ def main() -> None:
                         help="submitit's executor for --launcher slurm (local/debug: test it without a cluster)")
     parser.add_argument("--poll", type=float, help="seconds between checks of cells (default: 1 local, 10 slurm)")
     parser.add_argument("--reps", type=int, help="bootstrap resamples of the CIs (default 20000; smoke 2000)")
+    parser.add_argument("--reuse", type=Path, metavar="FOLDER",
+                        help="a grid's published results (its runs.json and marl_eval.json, e.g. "
+                        "docs/benchmarks/main): count the cells it has as finished, run the rest, and report both "
+                        "(a grid split across machines or sessions, where only that folder travels)")
     parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
     parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
     parser.add_argument("--no-policy-figures", action="store_true", help="skip the figures of one trained checkpoint")
@@ -507,8 +541,13 @@ def main() -> None:
         cells = grid_cells(runs_dir, g)
     except ValueError as err:
         parser.error(str(err))
+    reused = reused_runs(opts.reuse, cells) if opts.reuse else ([], {})
+    done = {(r.algo, r.env, r.method, r.seed) for r in reused[0]}
+    to_run = [c for c in cells if (c.algo, c.env, c.method, c.seed) not in done]
+    if opts.reuse:
+        print(f"{len(done)} cells reused from {opts.reuse}")
     if opts.plan:
-        print(plan(cells, opts.workers))
+        print(plan(to_run, opts.workers))
         return
     failed = []
     if not opts.plots_only:
@@ -521,14 +560,15 @@ def main() -> None:
                                         opts.cpus, opts.slurm_timeout)
         # A local worker gets its next cell at the next check, so local checks are frequent.
         try:
-            failed = schedule(cells, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
+            failed = schedule(to_run, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
         except SlurmSilent as err:
             sys.exit(f"error: {err}. Stopped waiting; the cells that finished are kept, and the same command "
                      "submits the rest (check the cluster with sinfo / squeue first)")
     import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
 
     report.report(cells, out, opts.reps or g.reps, ABLATIONS,
-                  0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes, g.inference_rounds)
+                  0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes, g.inference_rounds,
+                  reused)
     if failed:
         sys.exit(f"error: {len(failed)} cells failed: " + ", ".join(c.path.name for c in failed))
 

@@ -54,6 +54,29 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
     assert (plots / "learning_curves.png").exists() and (plots / "claims.md").read_text() == claims
 
 
+def test_reuse_runs_only_the_cells_a_published_record_lacks(smoke_grid, tmp_path):
+    """`--reuse FOLDER` counts the cells of a grid's runs.json as finished; a missing LoRA cell runs
+    with its base PS run (it needs its switch checkpoint), and the tables come out the same."""
+    _, out = smoke_grid
+    folder = tmp_path / "published"
+    folder.mkdir()
+    for name in (report.RECORD, "marl_eval.json"):
+        shutil.copy(out / name, folder / name)
+    record = json.loads((folder / report.RECORD).read_text())
+    record["runs"] = [r for r in record["runs"] if (r["env"], r["method"], r["seed"]) != ("3m", "ps+lora", 2)]
+    (folder / report.RECORD).write_text(json.dumps(record))
+    runs, again = tmp_path / "runs", tmp_path / "again"
+    done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--reuse", str(folder), "--out", str(again),
+                         "--no-policy-figures")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "6 cells reused" in done.stdout
+    assert sorted(p.name for p in runs.glob("*.log")) == ["3m__mappo__ps+lora__2__1k.log", "3m__mappo__ps__2__1k.log"]
+    assert (again / "aggregate.md").read_text() == (out / "aggregate.md").read_text()  # the rerun is deterministic
+    assert json.loads((again / "marl_eval.json").read_text()) == json.loads((out / "marl_eval.json").read_text())
+    bad = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--reuse", str(tmp_path / "none"), "--plan")
+    assert bad.returncode != 0 and "--reuse" in bad.stderr and "runs.json" in bad.stderr
+
+
 def test_slurm_launcher_through_submitit_local_executor(tmp_path):
     runs = tmp_path / "runs"
     done = reproduce_cli("--envs", "3m", "--methods", "ps", "ps+lora", "--seeds", "3", "--total-timesteps", "800",
@@ -115,6 +138,18 @@ def test_verdicts_follow_the_probability_of_improvement():
     clear = report.improvement(np.array([5.0, 6, 7, 8, 9]), np.array([0.0, 1, 2, 3, 4]), 500)
     assert clear[0] == 1.0 and clear[1] == 1.0
     assert report.score([0, 0, 1, 2, 3, 4]) == 2.5  # the mean of the last 4 evals
+
+
+def test_claims_compare_lora_with_mtl_and_seps_with_seps_lora():
+    base = np.array([10.0, 11, 12, 13, 14])
+    offsets = {"ps": 0, "ps+lora": 1, "mtl": 50, "seps": 0, "seps+lora": 100}
+    runs = [report.Run("mappo", "2s3z", method, seed, np.arange(4), np.full(4, value + offset),
+                       {"actor_trainable": 100})
+            for method, offset in offsets.items() for seed, value in enumerate(base)]
+    rows = report.claims(runs, report.aggregate(runs, 500), 500, reproduce.ABLATIONS).splitlines()
+    mtl, = [r for r in rows if r.startswith("| PS+LoRA is close to MTL | mappo / 2s3z | P(ps+lora > mtl) = 0.00")]
+    seps, = [r for r in rows if r.startswith("| SePS+LoRA beats SePS | mappo / 2s3z | P(seps+lora > seps) = 1.00")]
+    assert mtl.endswith("| not reproduced |") and seps.endswith("| reproduced |")
 
 
 def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
