@@ -271,21 +271,25 @@ def stale(out: Path) -> str | None:
     return None
 
 
-def plan(all_runs: list[Runs], workers: int, episodes: int) -> str:
-    """The runs not done yet and an estimate of their wall time (reproduce.py's `SPS` and start-up)."""
-    seconds, todo = 0.0, []
+def plan(all_runs: list[Runs], workers: int, episodes: int, rows: tuple[str, ...] | list[str] = ROWS) -> str:
+    """The runs that `rows` need (with their sources) not done yet, and an estimate of their wall time
+    (reproduce.py's `SPS` and start-up)."""
+    needed = set(rows) | {SOURCE_OF[row] for row in rows if SOURCE_OF[row]}
+    seconds, todo, total = 0.0, [], 0
     for runs in all_runs:
-        for cell in runs.cells.values():
+        cells = [cell for name, cell in runs.cells.items() if name in needed]
+        zero_shot = [path for name, path in runs.zero_shot.items() if name in needed]
+        total += len(cells) + len(zero_shot)
+        for cell in cells:
             if cell.final() is None:
                 todo.append(cell.path.name)
                 seconds += run_seconds(cell.env, cell.budget, cell.eval_interval, episodes)
-        for path in runs.zero_shot.values():
+        for path in zero_shot:
             if not path.exists():
                 todo.append(path.name)
                 seconds += START_S + episodes * 100 / 3000
     hours = seconds / 3600
     names = "\n".join(f"  {name}" for name in todo) or "  nothing"
-    total = sum(len(r.cells) + len(r.zero_shot) for r in all_runs)
     return (f"{total} runs, {total - len(todo)} done; to do:\n{names}\nabout {hours:.1f} worker-hours: "
             f"{hours / workers:.1f} h on {workers} workers")
 
@@ -321,7 +325,7 @@ def main() -> None:
         budgets = {a: opts.budget_a or BUDGETS.get(a, 200_000), b: opts.budget_b or BUDGETS.get(b, 200_000)}
         all_runs += [Runs(opts.runs_dir, (a, b), seed, budgets, opts.evals_per_run) for seed in opts.seeds]
     if opts.plan:
-        print(plan(all_runs, opts.workers, opts.eval_episodes))
+        print(plan(all_runs, opts.workers, opts.eval_episodes, opts.rows))
         return
     if not opts.table_only:
         opts.runs_dir.mkdir(parents=True, exist_ok=True)

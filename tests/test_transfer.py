@@ -270,6 +270,13 @@ def test_transfer_benchmark_plan(tmp_path):
     assert "  8m__mappo__ps+lora-fresh-critic-noid-from-3m__1__200k" in lines
     assert "  3m__mappo__ps-noid__1__200k" in lines
     assert "  3s5z__mappo__zero-shot-from-2s3z__3.json" in lines and lines[-1].endswith("h on 2 workers")
+    rows = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "transfer.py"), "--plan", "--runs-dir",
+                           str(tmp_path), "--rows", "zero-shot, no id", "ps (scratch)"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    names = rows.stdout.splitlines()[1:-1]  # per pair and seed: the no-id source, its zero-shot eval, scratch
+    assert rows.stdout.startswith("18 runs, 0 done") and len(names) == 18, rows.stdout + rows.stderr
+    assert "  3m__mappo__ps-noid__1__200k" in names and "  8m__mappo__ps__1__200k" in names
+    assert not any("lora" in name or "zero-shot-from" in name for name in names)
     assert not any(tmp_path.iterdir())
 
 
