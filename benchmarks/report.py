@@ -29,6 +29,7 @@ probability of improvement P(X > Y) over their seeds, with its 95% CI:
   "X beats Y":          reproduced if the CI lies above 0.5, not reproduced if below, else inconclusive;
   "X is close to Y":    not reproduced if the CI lies below 0.5, reproduced if its lower end is at
                         least 0.3 (Y wins at most 70% of the seed pairs), else inconclusive.
+A claim with fewer than 3 seeds of either method gets no verdict ("too few seeds").
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 CLOSE = 0.3  # "X is close to Y": the lower end of the CI of P(X > Y) is at least this
+MIN_SEEDS = 3  # a verdict needs this many seeds of both methods (the bootstrap CI of 1 or 2 seeds is degenerate)
 SCORE_EVALS = 4
 
 
@@ -197,7 +199,9 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
             return
         probs = [improvement(have[x], have[y], reps) for x, y in pairs]
         measured = "; ".join(f"P({x} > {y}) = {fmt(p)}" for (x, y), p in zip(pairs, probs, strict=True))
-        lines.append(f"| {claim} | {key[0]} / {key[1]} | {measured}{note} | {combine([rule(p) for p in probs])} |")
+        seeds = min(len(have[m]) for pair in pairs for m in pair)
+        verdict = combine([rule(p) for p in probs]) if seeds >= MIN_SEEDS else f"too few seeds ({seeds})"
+        lines.append(f"| {claim} | {key[0]} / {key[1]} | {measured}{note} | {verdict} |")
 
     for key in sorted(by_key):
         env = key[1]

@@ -35,8 +35,7 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
         assert (out / f"{name}.png").stat().st_size > 1000, name
     claims = (out / "claims.md").read_text()
     assert "| PS+LoRA beats PS | mappo / 3m | P(ps+lora > ps) = " in claims
-    assert all(row.rstrip(" |").rsplit("| ", 1)[1] in ("reproduced", "not reproduced", "inconclusive")
-               for row in claims.splitlines()[2:])
+    assert all(row.endswith("| too few seeds (2) |") for row in claims.splitlines()[2:])  # 2 seeds: no verdict
     assert "IQM score [95% CI]" in (out / "aggregate.md").read_text()
     assert "| 3m | " in (out / "inference.md").read_text()
 
@@ -150,6 +149,9 @@ def test_claims_compare_lora_with_mtl_and_seps_with_seps_lora():
     mtl, = [r for r in rows if r.startswith("| PS+LoRA is close to MTL | mappo / 2s3z | P(ps+lora > mtl) = 0.00")]
     seps, = [r for r in rows if r.startswith("| SePS+LoRA beats SePS | mappo / 2s3z | P(seps+lora > seps) = 1.00")]
     assert mtl.endswith("| not reproduced |") and seps.endswith("| reproduced |")
+    two = [r for r in runs if r.seed < 2]  # a clear gap, but 2 seeds
+    rows = report.claims(two, report.aggregate(two, 500), 500, reproduce.ABLATIONS).splitlines()
+    assert all(r.endswith("| too few seeds (2) |") for r in rows[2:]) and len(rows) > 2
 
 
 def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
