@@ -69,6 +69,11 @@ class Run:
         return score(list(self.values))
 
 
+def identity(x) -> tuple[str, str, str, int]:
+    """(algo, env, method, seed) of a grid cell or a `Run`: what a run of a grid is."""
+    return x.algo, x.env, x.method, x.seed
+
+
 def load(cells) -> tuple[list[Run], dict]:
     """The finished cells' curves (the grid's metric) and their merged marl-eval record."""
     runs, merged = [], {}
@@ -549,8 +554,8 @@ def report(cells, out: Path, reps: int, ablations: dict[str, dict], policy_episo
     `policy_episodes` 0 skips the policy figures; `inference_rounds` rounds time each actor; `reused`:
     runs and their marl-eval record taken from an earlier record (`reproduce.py --reuse`)."""
     runs, merged = load(cells)
-    order = {(c.algo, c.env, c.method, c.seed): i for i, c in enumerate(cells)}  # the grid's order, for the tables
-    runs = sorted(runs + reused[0], key=lambda r: order.get((r.algo, r.env, r.method, r.seed), len(order)))
+    order = {identity(c): i for i, c in enumerate(cells)}  # the grid's order, for the tables
+    runs = sorted(runs + reused[0], key=lambda r: order[identity(r)])
     merge_into(merged, reused[1])
     if not runs:
         print("no finished cells yet")

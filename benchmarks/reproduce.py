@@ -84,7 +84,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py)
 from grid import DEFAULT_BUDGET, METHODS, Cell, Method, metric  # noqa: E402
-from report import score  # noqa: E402  (benchmarks/report.py; rliable and matplotlib load only when used)
+from report import identity, score  # noqa: E402  (benchmarks/report.py; rliable and matplotlib load only when used)
 
 import envs  # noqa: E402
 
@@ -252,14 +252,14 @@ def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
         merged = json.loads((folder / "marl_eval.json").read_text())
     except (OSError, ValueError, KeyError) as err:
         sys.exit(f"error: --reuse {folder}: not a grid's results folder with runs.json and marl_eval.json ({err})")
-    wanted = {(c.algo, c.env, c.method, c.seed): c for c in cells if c.final() is None}
-    runs = [r for r in runs if (cell := wanted.get((r.algo, r.env, r.method, r.seed))) is not None
+    wanted = {identity(c): c for c in cells if c.final() is None}
+    runs = [r for r in runs if (cell := wanted.get(identity(r))) is not None
             and (r.meta["budget"], r.meta["eval_interval"]) == (cell.budget, cell.eval_interval)]
     # A paired LoRA cell that runs here needs its base run's switch checkpoint, so that base runs too.
-    taken = {(r.algo, r.env, r.method, r.seed) for r in runs}
+    taken = {identity(r) for r in runs}
     key_of = {c.path: key for key, c in wanted.items()}
     bases = {key_of.get(c.base) for key, c in wanted.items() if key not in taken and c.base is not None}
-    runs = [r for r in runs if (r.algo, r.env, r.method, r.seed) not in bases]
+    runs = [r for r in runs if identity(r) not in bases]
     record: dict = {}
     for r in runs:
         family, algo, seed = family_of(r.env), f"{r.algo}_{r.method}", f"seed_{r.seed}"
@@ -542,8 +542,8 @@ def main() -> None:
     except ValueError as err:
         parser.error(str(err))
     reused = reused_runs(opts.reuse, cells) if opts.reuse else ([], {})
-    done = {(r.algo, r.env, r.method, r.seed) for r in reused[0]}
-    to_run = [c for c in cells if (c.algo, c.env, c.method, c.seed) not in done]
+    done = {identity(r) for r in reused[0]}
+    to_run = [c for c in cells if identity(c) not in done]
     if opts.reuse:
         print(f"{len(done)} cells reused from {opts.reuse}")
     if opts.plan:
