@@ -1,4 +1,4 @@
-"""Aggregate a grid of benchmarks/reproduce.py with rliable, draw the figures, print the claims table.
+"""Aggregate a grid of benchmarks/reproduce.py (rliable's statistics), draw the figures, print the claims table.
 
 Reads only the results on disk: `marl_eval.json` and `cell.json` in each run folder (and, for the
 policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
@@ -24,7 +24,7 @@ has a runs.json and exits 1, naming each table that differs (CI runs it, so a ta
 left behind by a change of this module fails).
 
 The score of a run is the mean of its last 4 evals (`score`). CIs are percentile
-stratified-bootstrap intervals over seeds (rliable). A verdict compares two methods by the
+stratified-bootstrap intervals over seeds, as rliable computes them (`_interval`). A verdict compares two methods by the
 probability of improvement P(X > Y) over their seeds, with its 95% CI:
   "X beats Y":          reproduced if the CI lies above 0.5, not reproduced if below, else inconclusive;
   "X is close to Y":    not reproduced if the CI lies below 0.5, reproduced if its lower end is at
@@ -37,12 +37,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import trim_mean
 
 CLOSE = 0.3  # "X is close to Y": the lower end of the CI of P(X > Y) is at least this
 MIN_SEEDS = 3  # a verdict needs this many seeds of both methods (the bootstrap CI of 1 or 2 seeds is degenerate)
@@ -103,18 +103,41 @@ def merge_into(merged: dict, record: dict) -> None:
                 merged.setdefault(family, {}).setdefault(env, {}).setdefault(algo, {}).update(by_seed)
 
 
-def _interval(score_dict: dict, func, reps: int) -> dict[str, tuple]:
-    from rliable import library
-
-    # rliable's stratified bootstraps draw their resamples from numpy's global RNG, not from
-    # random_state. Without this seed, a CI bound moved by up to 12 between two runs on the same
-    # scores (5 seeds, 20000 reps).
+def _interval(score_dict: dict, stat, reps: int) -> dict[str, tuple]:
+    """Point estimate and 95% percentile CI of `stat` for each entry of `score_dict`, by rliable's
+    stratified bootstrap over seeds: every resample redraws the rows (seeds) of each array of an
+    entry with replacement, independently per task and eval step. `stat` maps arrays with a leading
+    axis of resamples to (resamples, k) values, so all `reps` resamples are computed at once (rliable
+    calls its function once per resample: one P(X > Y) of 5 seeds with 20000 resamples took 39 s
+    with rliable and 1.1 s here, on a busy 2-core machine). The indices are drawn as
+    rliable's `get_interval_estimates` draws them, one `np.random.choice` per array and resample
+    from numpy's global RNG, seeded with 0 here so that the tables do not depend on what ran
+    before; the intervals equal rliable's (tests/test_reproduce.py)."""
     np.random.seed(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # arch's RandomState notice
-        point, ci = library.get_interval_estimates(score_dict, func, reps=reps,
-                                                   random_state=np.random.RandomState(0))
-    return {k: (point[k], ci[k][0], ci[k][1]) for k in point}
+    alpha = (1.0 - 0.95) / 2  # the percentiles as arch's conf_int computes them, to the last bit
+    out = {}
+    for key, arrays in score_dict.items():
+        arrays = list(arrays) if isinstance(arrays, list) else [arrays]
+        draws = [[np.random.choice(len(a), a.shape) for a in arrays] for _ in range(reps)]
+        resampled = [np.take_along_axis(a[None], np.stack([d[i] for d in draws]), axis=1)
+                     for i, a in enumerate(arrays)]
+        values = stat(*resampled)
+        lower, upper = np.percentile(values, [100 * alpha, 100 * (1.0 - alpha)], axis=0)
+        out[key] = (stat(*(a[None] for a in arrays))[0], lower, upper)
+    return out
+
+
+def _iqm(x: np.ndarray) -> np.ndarray:
+    """rliable's IQM (the 25% trimmed mean over runs and tasks) of each resample x[i]."""
+    return trim_mean(x.reshape(len(x), -1), 0.25, axis=1)
+
+
+def _probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) of each resample pair (x[i], y[i]) of one task's scores: the share of seed pairs
+    where X wins, a tie counting half (the Mann-Whitney U over n_x n_y, as rliable computes it)."""
+    x, y = x.reshape(len(x), -1), y.reshape(len(y), -1)
+    wins = (x[:, :, None] > y[:, None, :]).sum(axis=(1, 2)) + 0.5 * (x[:, :, None] == y[:, None, :]).sum(axis=(1, 2))
+    return wins / (x.shape[1] * y.shape[1])
 
 
 def scores(runs: list[Run]) -> dict[tuple[str, str], dict[str, np.ndarray]]:
@@ -128,12 +151,10 @@ def scores(runs: list[Run]) -> dict[tuple[str, str], dict[str, np.ndarray]]:
 
 def aggregate(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, dict]]:
     """IQM and mean with 95% CIs per (algo, env) and method."""
-    from rliable import metrics
-
     out = {}
     for key, by_method in scores(runs).items():
         est = _interval({m: s[:, None] for m, s in by_method.items()},
-                        lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]), reps)
+                        lambda s: np.stack([_iqm(s), s.reshape(len(s), -1).mean(axis=1)], axis=1), reps)
         out[key] = {m: {"n": len(by_method[m]), "iqm": tuple(float(x[0]) for x in est[m]),
                         "mean": tuple(float(x[1]) for x in est[m])} for m in by_method}
     return out
@@ -141,17 +162,13 @@ def aggregate(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, dic
 
 def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, float]:
     """P(X > Y) over the seeds of two methods, with its 95% CI."""
-    from rliable import metrics
-
     (est,) = _interval({"x,y": [x[:, None], y[:, None]]},
-                       lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps).values()
+                       lambda a, b: _probability_of_improvement(a, b)[:, None], reps).values()
     return tuple(float(v[0]) for v in est)
 
 
 def curves(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, tuple]]:
     """{(algo, env): {method: (steps, IQM, lower, upper)}} at the eval steps all seeds have."""
-    from rliable import metrics
-
     grouped: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
         grouped[run.algo, run.env][run.method].append(run)
@@ -166,8 +183,8 @@ def curves(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, tuple]
                 aligned.append({grid_steps[i]: r.values[i] for i in order})
             steps = sorted(set.intersection(*(set(a) for a in aligned)))
             table = np.array([[a[s] for s in steps] for a in aligned])[:, None, :]
-            (est,) = _interval({method: table}, lambda t: np.array(
-                [metrics.aggregate_iqm(t[..., j]) for j in range(t.shape[-1])]), max(reps // 20, 200)).values()
+            iqm_per_step = lambda t: trim_mean(t.reshape(len(t), -1, t.shape[-1]), 0.25, axis=1)  # noqa: E731
+            (est,) = _interval({method: table}, iqm_per_step, max(reps // 20, 200)).values()
             out[key][method] = (np.array(steps), *est)
     return out
 

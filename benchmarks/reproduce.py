@@ -1,4 +1,4 @@
-"""Reproduce the paper's claims at laptop scale: run a grid of training runs, aggregate with rliable,
+"""Reproduce the paper's claims at laptop scale: run a grid of training runs, aggregate as rliable does,
 draw the figures and print the claims table.
 
     python benchmarks/reproduce.py --grid smoke                   # the test suite's run, under a minute
@@ -17,7 +17,7 @@ The paper's full grid (12M env steps, 5 seeds) on a Slurm cluster, one job per c
     python benchmarks/reproduce.py --grid main --total-timesteps 12000000 --launcher slurm \\
         --partition cpu --time 2880 --cpus 2 --runs-dir runs/paper
 
-Needs the `repro` extra: `pip install -e '.[repro]'` (rliable, submitit, matplotlib).
+Needs the `repro` extra: `pip install -e '.[repro]'` (submitit, matplotlib).
 
 Cells. Each cell (algo, env, method, seed) is its own processes of `algos/<algo>_lora.py` in
 `<runs-dir>/<env>__<algo>__<method>__<seed>__<B/1000>k` (benchmarks/grid.py, shared with
@@ -45,7 +45,7 @@ All cells merge into `<out>/marl_eval.json` (`--out`, by default docs/benchmarks
 include).
 
 Aggregation (benchmarks/report.py): per env and method, the IQM and mean of the scores over seeds
-with 95% stratified-bootstrap CIs (rliable), the probability of improvement of PS+LoRA over PS, NPS
+with 95% stratified-bootstrap CIs (rliable's), the probability of improvement of PS+LoRA over PS, NPS
 and MTL and of SePS+LoRA over SePS, learning curves (IQM and CI per eval step) and the claims table with a verdict each.
 
 Sizing of the main grid (about 2.5 h of wall time on the 2-core machine, 2 workers). Measured MAPPO
@@ -84,7 +84,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grid  # noqa: E402  (benchmarks/grid.py)
 from grid import DEFAULT_BUDGET, METHODS, Cell, Method, metric  # noqa: E402
-from report import identity, score  # noqa: E402  (benchmarks/report.py; rliable and matplotlib load only when used)
+from report import identity, score  # noqa: E402  (benchmarks/report.py; matplotlib loads only when used)
 
 import envs  # noqa: E402
 
@@ -564,7 +564,7 @@ def main() -> None:
         except SlurmSilent as err:
             sys.exit(f"error: {err}. Stopped waiting; the cells that finished are kept, and the same command "
                      "submits the rest (check the cluster with sinfo / squeue first)")
-    import report  # benchmarks/report.py: rliable, matplotlib (the `repro` extra)
+    import report  # benchmarks/report.py: matplotlib (the `repro` extra)
 
     report.report(cells, out, opts.reps or g.reps, ABLATIONS,
                   0 if opts.no_policy_figures else opts.policy_episodes or g.policy_episodes, g.inference_rounds,

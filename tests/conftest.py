@@ -10,7 +10,7 @@ from _scripts import reproduce_cli
 def smoke_grid(tmp_path_factory) -> tuple[Path, Path]:
     """`reproduce.py --grid smoke` run once with the local launcher: `(runs dir, out dir)`. The Slurm
     tests compare their grid with this one."""
-    pytest.importorskip("rliable")
+    pytest.importorskip("matplotlib")
     pytest.importorskip("submitit")
     root = tmp_path_factory.mktemp("smoke")
     runs, out = root / "runs", root / "out"

@@ -1,5 +1,5 @@
-"""benchmarks/reproduce.py: the smoke grid end to end (local launcher, reuse, marl-eval JSON, rliable,
-figures, claims), the Slurm path through submitit's local executor, and the grid's auto-switch legs."""
+"""benchmarks/reproduce.py: the smoke grid end to end (local launcher, reuse, marl-eval JSON, CIs equal
+to rliable's, figures, claims), the Slurm path through submitit's local executor, and the grid's auto-switch legs."""
 
 import json
 import shutil
@@ -14,7 +14,7 @@ import grid  # noqa: E402
 import report  # noqa: E402
 import reproduce  # noqa: E402
 
-pytest.importorskip("rliable")
+pytest.importorskip("matplotlib")
 pytest.importorskip("submitit")
 
 def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
@@ -166,6 +166,44 @@ def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
     first = intervals()
     np.random.seed(2)
     assert intervals() == first
+
+
+def test_vectorised_bootstrap_gives_rliables_intervals_exactly():
+    """report.py computes every resample at once; rliable calls its metric once per resample. Same
+    draws, same statistics: the same floats, with ties and unequal seed counts."""
+    import warnings
+
+    library, metrics = pytest.importorskip("rliable.library"), pytest.importorskip("rliable.metrics")
+
+    def rliable_interval(score_dict, func, reps):
+        np.random.seed(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = library.get_interval_estimates(score_dict, func, reps=reps,
+                                                       random_state=np.random.RandomState(0))
+        return [(point[k], ci[k][0], ci[k][1]) for k in point]
+
+    x, y = np.array([1.0, 2.5, 2.5, 0.5, 4.0]), np.array([2.5, 1.0, 3.0])  # 5 and 3 seeds, ties
+    runs = [report.Run("mappo", "3m", method, seed, np.array([100, 200, 300]), v * np.array([0.5, 1.0, 1.0]),
+                       {"eval_interval": 100}) for method, values in (("ps", x), ("nps", y))
+            for seed, v in enumerate(values)]
+    score = {m: np.array([r.score for r in runs if r.method == m]) for m in ("ps", "nps")}  # 5/6 of x, y
+    expected = rliable_interval({m: score[m][:, None] for m in ("ps", "nps")},  # in report's order
+                                lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]), 300)
+    got = report.aggregate(runs, 300)["mappo", "3m"]
+    for (point, low, high), method in zip(expected, ("ps", "nps"), strict=True):
+        assert got[method]["iqm"] == (point[0], low[0], high[0])
+        assert got[method]["mean"] == (point[1], low[1], high[1])
+    (point, low, high), = rliable_interval({"x,y": [x[:, None], y[:, None]]},
+                                           lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), 300)
+    assert report.improvement(x, y, 300) == (point[0], low[0], high[0])
+    table = np.array([r.values for r in runs if r.method == "ps"])[:, None, :]
+    (point, low, high), = rliable_interval({"ps": table}, lambda t: np.array(
+        [metrics.aggregate_iqm(t[..., j]) for j in range(t.shape[-1])]), 200)
+    steps, *curve = report.curves(runs, 20 * 200)["mappo", "3m"]["ps"]
+    assert list(steps) == [100, 200, 300]
+    for mine, theirs in zip(curve, (point, low, high), strict=True):
+        np.testing.assert_array_equal(mine, theirs)
 
 
 def test_plan_counts_only_the_cells_still_to_run(tmp_path):

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from _scripts import ROOT, reproduce_cli
 
-pytest.importorskip("rliable")
+pytest.importorskip("matplotlib")
 pytest.importorskip("submitit")
 
 JOB_NAME = "lorasa-repro"  # reproduce.py's job name
