@@ -128,8 +128,9 @@ def _interval(score_dict: dict, stat, reps: int) -> dict[str, tuple]:
 
 
 def _iqm(x: np.ndarray) -> np.ndarray:
-    """rliable's IQM (the 25% trimmed mean over runs and tasks) of each resample x[i]."""
-    return trim_mean(x.reshape(len(x), -1), 0.25, axis=1)
+    """rliable's IQM (the 25% trimmed mean over runs and tasks) of each resample x[i], shaped
+    (resamples, runs, tasks) or (resamples, runs, tasks, eval steps): one IQM per eval step then."""
+    return trim_mean(x.reshape(len(x), -1, *x.shape[3:]), 0.25, axis=1)
 
 
 def _probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -183,8 +184,7 @@ def curves(runs: list[Run], reps: int) -> dict[tuple[str, str], dict[str, tuple]
                 aligned.append({grid_steps[i]: r.values[i] for i in order})
             steps = sorted(set.intersection(*(set(a) for a in aligned)))
             table = np.array([[a[s] for s in steps] for a in aligned])[:, None, :]
-            iqm_per_step = lambda t: trim_mean(t.reshape(len(t), -1, t.shape[-1]), 0.25, axis=1)  # noqa: E731
-            (est,) = _interval({method: table}, iqm_per_step, max(reps // 20, 200)).values()
+            (est,) = _interval({method: table}, _iqm, max(reps // 20, 200)).values()
             out[key][method] = (np.array(steps), *est)
     return out
 
