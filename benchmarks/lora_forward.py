@@ -36,7 +36,7 @@ import argparse
 import copy
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -69,7 +69,7 @@ class AgentStack(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, n_agents: int, n_groups: int) -> None:
         super().__init__()
-        for name, (i, o) in zip(LAYER_NAMES, layer_sizes(obs_dim, act_dim)):
+        for name, (i, o) in zip(LAYER_NAMES, layer_sizes(obs_dim, act_dim), strict=True):
             setattr(self, name, AgentLinear(i, o, n_agents, n_groups))
 
     def layers(self) -> list[AgentLinear]:
@@ -130,7 +130,7 @@ class LoopLoRAStack(nn.Module):
         for i, agent in enumerate(self.agents):
             layers = [
                 (lambda v, lin=lin, A=A, B=B, s=s: lin(v) + s * F.linear(F.linear(v, A), B))
-                for lin, A, B, s in zip(agent.linears, agent.A, agent.B, self.scalings)
+                for lin, A, B, s in zip(agent.linears, agent.A, agent.B, self.scalings, strict=True)
             ]
             outputs.append(actor_body(layers, x[:, i]))
         return torch.stack(outputs, dim=1)

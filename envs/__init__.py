@@ -12,7 +12,8 @@ Factories import their module lazily, so `import envs` stays cheap (no MuJoCo, n
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from pettingzoo.utils.env import ParallelEnv
 
@@ -85,5 +86,6 @@ def make_env(name: str, **kwargs: Any) -> ParallelEnv:
 
 
 __all__ = [
-    "ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco", "MAMUJOCO_SCENARIOS", "COMBAT_MAPS",
+    "ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco",
+    "MAMUJOCO_SCENARIOS", "COMBAT_MAPS",
 ]

@@ -68,9 +68,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 from gymnasium import spaces
@@ -113,7 +113,10 @@ UNIT_TYPES: dict[str, UnitType] = {
         hits_air=False, splash=True, mask_range=7.0,
     ),
     "marine": UnitType(45, 0, 0, 6, 1, 0.61, 3.15, 5.0, 0.375, light=True),
-    "marauder": UnitType(125, 0, 1, 10, 1, 1.07, 3.15, 6.0, 0.5625, bonus=10, bonus_vs=K.BONUS_ARMOURED, armoured=True, hits_air=False),
+    "marauder": UnitType(
+        125, 0, 1, 10, 1, 1.07, 3.15, 6.0, 0.5625, bonus=10, bonus_vs=K.BONUS_ARMOURED, armoured=True,
+        hits_air=False,
+    ),
     "medivac": UnitType(150, 0, 1, 0, 0, 1.0, 3.5, 4.0, 0.75, armoured=True, air=True, hits_air=False, healer=True),
 }
 
@@ -330,7 +333,8 @@ class CombatEnv(ParallelEnv):
 
     def _check_agent(self, agent: str) -> None:
         if agent not in self._index:
-            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+            first, last = self.possible_agents[0], self.possible_agents[-1]
+            raise ValueError(f"unknown agent {agent!r}; agents are {first}..{last}")
 
     # --- episode ----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
@@ -384,13 +388,13 @@ class CombatEnv(ParallelEnv):
         if ended:
             terminations = dict.fromkeys(agents, True)
         else:
-            terminations = {agent: not live for agent, live in zip(agents, alive)}
+            terminations = {agent: not live for agent, live in zip(agents, alive, strict=True)}
         if truncated:  # agents that died on the last step were terminated, not truncated
-            truncations = dict(zip(agents, alive))
+            truncations = dict(zip(agents, alive, strict=True))
         else:
             truncations = dict.fromkeys(agents, False)
-        infos = {agent: {"action_mask": masks[row]} for agent, row in zip(agents, rows)}
-        observations = {agent: obs[row] for agent, row in zip(agents, rows)}
+        infos = {agent: {"action_mask": masks[row]} for agent, row in zip(agents, rows, strict=True)}
+        observations = {agent: obs[row] for agent, row in zip(agents, rows, strict=True)}
         if ended or truncated:
             episode = {"r": self._return, "l": self._steps}
             for info in infos.values():
@@ -398,7 +402,7 @@ class CombatEnv(ParallelEnv):
                 info["episode"] = episode
             self._set_live([])
         elif not all(alive):
-            self._set_live([row for row, live in zip(rows, alive) if live])
+            self._set_live([row for row, live in zip(rows, alive, strict=True) if live])
         return observations, rewards, terminations, truncations, infos
 
     def _set_live(self, rows: list[int]) -> None:
@@ -770,7 +774,8 @@ def heuristic_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
             t = targets.get(agent, -1)
             if units[i, K.HEALER] > 0:
                 if t < 0 or units[t, K.ALIVE] == 0 or units[t, K.HP] >= units[t, K.HP_MAX]:
-                    hurt = (units[:n, K.ALIVE] > 0) & (units[:n, K.HEALER] == 0) & (units[:n, K.HP] < units[:n, K.HP_MAX])
+                    alive, healer = units[:n, K.ALIVE] > 0, units[:n, K.HEALER] > 0
+                    hurt = alive & ~healer & (units[:n, K.HP] < units[:n, K.HP_MAX])
                     t = _nearest(units, i, np.flatnonzero(hurt))
                 action = env.attack_unit(agent, t) if t >= 0 else _STOP
             else:
@@ -807,7 +812,8 @@ def focus_fire_policy(env: CombatEnv) -> Callable[[dict, dict], dict]:
                 continue
             i = env._index[agent]
             if units[i, K.HEALER] > 0:
-                hurt = np.flatnonzero((allies[:, K.ALIVE] > 0) & (allies[:, K.HEALER] == 0) & (allies[:, K.HP] < allies[:, K.HP_MAX]))
+                alive, healer = allies[:, K.ALIVE] > 0, allies[:, K.HEALER] > 0
+                hurt = np.flatnonzero(alive & ~healer & (allies[:, K.HP] < allies[:, K.HP_MAX]))
                 t = int(hurt[np.argmin(allies[hurt, K.HP] / allies[hurt, K.HP_MAX])]) if len(hurt) else -1
                 actions[agent] = env.attack_unit(agent, t) if t >= 0 else _STOP
                 continue

@@ -50,7 +50,9 @@ SCENARIOS: dict[str, tuple[str, str]] = {
 WALKER_3X2 = (("foot_joint", "leg_joint"), ("thigh_joint", "foot_left_joint"), ("leg_left_joint", "thigh_left_joint"))
 
 # MuJoCo data arrays that gymnasium-robotics' observation builders read.
-_DATA_FIELDS = ("qpos", "qvel", "qfrc_actuator", "cinert", "cvel", "cfrc_ext", "ten_J", "ten_length", "ten_velocity", "xpos")
+_DATA_FIELDS = (
+    "qpos", "qvel", "qfrc_actuator", "cinert", "cvel", "cfrc_ext", "ten_J", "ten_length", "ten_velocity", "xpos",
+)
 
 
 def walker3x2_factorization() -> dict[str, Any]:
@@ -139,7 +141,8 @@ class MaMuJoCoEnv(ParallelEnv):
         factorization = walker3x2_factorization() if name == "walker3x2" else None
         try:
             ref = MultiAgentMujocoEnv(
-                scenario, conf, agent_obsk=agent_obsk, agent_factorization=factorization, render_mode=render_mode, **kwargs
+                scenario, conf, agent_obsk=agent_obsk, agent_factorization=factorization, render_mode=render_mode,
+                **kwargs,
             )
         except (NotImplementedError, KeyError) as err:
             raise ValueError(f"unknown MaMuJoCo scenario {name!r}: {err!r}") from None
@@ -173,7 +176,7 @@ class MaMuJoCoEnv(ParallelEnv):
         low, high = self._env.action_space.low, self._env.action_space.high
         self.action_spaces = {
             agent: gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
-            for agent, ids in zip(self.possible_agents, np.split(act_ids, np.cumsum(sizes)[:-1]))
+            for agent, ids in zip(self.possible_agents, np.split(act_ids, np.cumsum(sizes)[:-1]), strict=True)
         }
 
         # Source vector: [single-agent obs (state), MuJoCo data fields, 0.0, 1.0]. The two constants
@@ -240,7 +243,7 @@ class MaMuJoCoEnv(ParallelEnv):
 
         self.observation_spaces = {
             agent: gymnasium.spaces.Box(-np.inf, np.inf, (s.stop - s.start,), np.float64)
-            for agent, s in zip(self.possible_agents, self._slices)
+            for agent, s in zip(self.possible_agents, self._slices, strict=True)
         }
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n_state,), np.float64)
         self._state = np.zeros(n_state)
@@ -263,12 +266,12 @@ class MaMuJoCoEnv(ParallelEnv):
         if self._clip is not None:
             np.clip(flat, *self._clip, out=flat)
         if self._rows is not None:  # equal sizes: row views are the cheapest split
-            return dict(zip(self.possible_agents, flat.reshape(self._rows)))
+            return dict(zip(self.possible_agents, flat.reshape(self._rows), strict=True))
         for i, builder in self._slow_agents:
             s = self._slices[i]
             obs = builder(self._env.data)
             flat[s.start : s.start + len(obs)] = obs
-        return {agent: flat[s] for agent, s in zip(self.possible_agents, self._slices)}
+        return {agent: flat[s] for agent, s in zip(self.possible_agents, self._slices, strict=True)}
 
     def _refresh_sources(self) -> None:
         """Cache views of the MuJoCo data fields the observations read (then the two constants)."""

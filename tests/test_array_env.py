@@ -27,10 +27,12 @@ class TinyEnv(ParallelEnv):
     possible_agents = ["a", "b", "c"]
 
     def __init__(self, continuous=False, masked=True, limit=6, die_at=3, all_die_at=None, with_state=True):
-        self.continuous, self.masked, self.limit, self.die_at, self.all_die_at = continuous, masked, limit, die_at, all_die_at
+        self.continuous, self.masked, self.limit = continuous, masked, limit
+        self.die_at, self.all_die_at = die_at, all_die_at
         self.render_mode = "rgb_array"
         self.agents = []
-        self._obs_spaces = {a: spaces.Box(-10, 10, shape, np.float32) for a, shape in zip("abc", [(2,), (3,), (2, 2)])}
+        shapes = [(2,), (3,), (2, 2)]
+        self._obs_spaces = {a: spaces.Box(-10, 10, shape, np.float32) for a, shape in zip("abc", shapes, strict=True)}
         if continuous:
             self._act_spaces = {"a": spaces.Box(-2, 2, (2,), np.float32), "b": spaces.Box(-1, 1, (1,), np.float32),
                                 "c": spaces.Box(0, 1, (2,), np.float32)}
@@ -206,7 +208,7 @@ def test_sb3_vec_envs(vec_env_cls):
     try:
         obs = venv.reset()
         assert obs["obs"].shape == (2, 3, 4) and obs["action_mask"].shape == (2, 3, 4)
-        for t in range(1, 5):
+        for _ in range(1, 5):
             obs, rewards, dones, infos = venv.step(np.array([[1, 1, 1], [2, 2, 0]]))
         assert dones.all()  # truncated at the limit, then auto-reset
         for info in infos:

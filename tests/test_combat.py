@@ -10,11 +10,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
+from envs import COMBAT_MAPS, ArrayEnv, make_env
 from envs import _combat_kernels as K
-from envs import COMBAT_MAPS, make_env
-from envs import ArrayEnv
 from envs.combat import (
-    MAPS, CombatEnv, combat_env, focus_fire_policy, heuristic_policy, random_policy, write_gif,
+    MAPS,
+    CombatEnv,
+    combat_env,
+    focus_fire_policy,
+    heuristic_policy,
+    random_policy,
+    write_gif,
 )
 
 # map: (n_agents, n_enemies, n_actions, obs size, state size, episode limit); SMAC's numbers.
@@ -123,7 +128,7 @@ def test_custom_map() -> None:
 def test_truncation_at_the_limit() -> None:
     env = combat_env(allies={"stalker": 1}, enemies={"stalker": 1}, episode_limit=3)
     env.reset(seed=0)
-    for step in range(3):
+    for _ in range(3):
         obs, rewards, terms, truncs, infos = env.step({"agent_0": 1})
     assert truncs == {"agent_0": True} and terms == {"agent_0": False}
     assert infos["agent_0"]["battle_won"] is False

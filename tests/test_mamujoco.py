@@ -31,7 +31,8 @@ def random_actions(env, rng: np.random.Generator) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize(
     "name, agent_obsk",
-    [(name, 1) for name in NAMED + OTHERS] + [("ant4x2", 0), ("humanoid9|8", 2), ("walker3x2", 2), ("halfcheetah2x3", 3)],
+    [(name, 1) for name in NAMED + OTHERS]
+    + [("ant4x2", 0), ("humanoid9|8", 2), ("walker3x2", 2), ("halfcheetah2x3", 3)],
 )
 def test_observations_equal_gymnasium_robotics(name: str, agent_obsk: int) -> None:
     ours = mamujoco_env(name, agent_obsk=agent_obsk, agent_id=False, global_state_obs=False)
@@ -105,7 +106,7 @@ def test_time_limit_is_truncation_with_episode_stats() -> None:
     env = mamujoco_env("halfcheetah2x3", max_episode_steps=5)
     env.reset(seed=0)
     total = 0.0
-    for t in range(5):
+    for _ in range(5):
         _, rew, term, trunc, infos = env.step({a: np.zeros(3) for a in env.possible_agents})
         total += rew["agent_0"]
     assert trunc == {"agent_0": True, "agent_1": True} and not any(term.values())
@@ -118,7 +119,7 @@ def test_time_limit_is_truncation_with_episode_stats() -> None:
 def test_termination() -> None:
     env = mamujoco_env("humanoid9|8")
     env.reset(seed=0)
-    for t in range(1000):
+    for t in range(1000):  # noqa: B007 (t counts the steps, read after the loop)
         _, _, term, trunc, infos = env.step({a: np.full(env.action_space(a).shape, 0.4) for a in env.possible_agents})
         if not env.agents:
             break
@@ -137,7 +138,7 @@ def test_determinism_by_seed() -> None:
         return out
 
     a, b, c = rollout(3), rollout(3), rollout(4)
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not np.array_equal(a[0], c[0])
 
 
