@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from _scripts import last, load_script, quick_args, read_csv
+from _tolerance import sum_tolerance
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
@@ -38,6 +39,8 @@ def test_preceding_correction_and_surrogate():
     log_ratios = np.log(np.array([[[1.5, 9.0, 0.8], [1.0, 0.5, 1.02]]]))  # (T=1, E=2, N=3)
     preceding = np.array([True, False, True])  # agent 1 is neither updated yet nor counted
     product = a2po.preceding_ratio(log_ratios, preceding)
+    # These are float64 (np.log, a sum of 3 terms, np.exp): numpy's default rtol of 1e-7 is far above
+    # their rounding; the float32 surrogate below is one multiply per factor, within torch's default.
     np.testing.assert_allclose(product, [[1.2, 1.02]])
     np.testing.assert_allclose(a2po.preceding_correction(product, 0.1), [[1.1, 1.02]])
     np.testing.assert_allclose(a2po.preceding_ratio(log_ratios, np.zeros(3, bool)), np.ones((1, 2)))
@@ -99,21 +102,24 @@ def test_truncated_is_gae_is_sb3_gae_when_ratios_are_one():
     sb3.compute_returns_and_advantage(torch.tensor(last_values), last_dones)
 
     args = (rewards, values, starts, last_values, last_dones, gamma, lam)
-    np.testing.assert_allclose(a2po.truncated_is_gae(*args), sb3.advantages, rtol=1e-5, atol=1e-6)
+    # SB3 computes in float32: each step of the recursion adds 3 terms of size below 5, over T steps.
+    tol = sum_tolerance(terms=3 * T, magnitude=5.0)
+    np.testing.assert_allclose(a2po.truncated_is_gae(*args), sb3.advantages, **tol)
     ones, above_one = np.ones((T, n_envs)), np.full((T, n_envs), 3.0)  # min(1, w) caps the traces at lambda
-    np.testing.assert_allclose(a2po.truncated_is_gae(*args, ones), sb3.advantages, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(a2po.truncated_is_gae(*args, above_one), sb3.advantages, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a2po.truncated_is_gae(*args, ones), sb3.advantages, **tol)
+    np.testing.assert_allclose(a2po.truncated_is_gae(*args, above_one), sb3.advantages, **tol)
 
     # w = 0 cuts every trace: one-step TD errors, bootstrapped as GAE is.
     next_values = np.concatenate([values[1:], last_values[None]])
     non_terminal = 1.0 - np.concatenate([starts[1:], last_dones[None]])
     td = rewards + gamma * next_values * non_terminal - values
-    np.testing.assert_allclose(a2po.truncated_is_gae(*args, np.zeros((T, n_envs))), td, rtol=1e-6, atol=1e-6)
+    td_tol = sum_tolerance(terms=3, magnitude=5.0)  # one step: r + gamma V' (1 - done) - V
+    np.testing.assert_allclose(a2po.truncated_is_gae(*args, np.zeros((T, n_envs))), td, **td_tol)
     # A weight at step k cuts only the traces through k: steps from k on keep plain GAE.
     half = np.ones((T, n_envs))
     half[5] = 0.5
     cut = a2po.truncated_is_gae(*args, half)
-    np.testing.assert_allclose(cut[5:], sb3.advantages[5:], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cut[5:], sb3.advantages[5:], **tol)
     assert not np.allclose(cut[4, 1], sb3.advantages[4, 1])
 
 
@@ -140,11 +146,13 @@ def test_chunk_layout_and_recomputed_log_probs_match_the_rollout():
         hidden, starts = new_hidden, np.float32(t % 7 == 6) * np.ones(E, np.float32)
 
     stored = buffer.per_agent(buffer.log_probs)
-    np.testing.assert_allclose(a2po.from_chunks(a2po.to_chunks(stored, L), E), stored)
+    np.testing.assert_array_equal(a2po.from_chunks(a2po.to_chunks(stored, L), E), stored)  # a reshape: exact
     for mb in buffer.recurrent_chunks(L, 3):
         np.testing.assert_array_equal(a2po.to_chunks(stored, L)[:, mb.index], mb.old_log_probs.numpy())
     recomputed = a2po.rollout_log_probs(actor, buffer, L, torch.device("cpu"))
-    np.testing.assert_allclose(recomputed, stored, atol=1e-5)
+    # One step at a time against one forward per chunk, in float32: a step adds about D + 4 x 16 terms
+    # of size below 1, and the hidden state carries rounding over the L steps of a chunk.
+    np.testing.assert_allclose(recomputed, stored, **sum_tolerance(terms=L * (D + 4 * 16)))
 
 
 # ---- Whole runs ------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@
 import numpy as np
 import pytest
 import torch
+from _tolerance import sum_tolerance
 from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 
@@ -18,6 +19,14 @@ from sb3_lorasa.lora import AgentGRU, AgentLinear, add_lora, merge_lora
 from sb3_lorasa.networks import Critic, RecurrentActor
 
 N, OBS, ACT, H = 4, 7, 5, 16
+F64 = torch.float64
+# A Gaussian log-prob adds about 3 terms per action dimension ((u - m)^2 / 2 s^2, log s, the constant),
+# each below 15 in size here (the tanh correction log(1 - tanh(u)^2 + 1e-6) is at most 14 per dim).
+LOG_PROB_TOL = sum_tolerance(terms=3 * ACT, magnitude=15.0)
+# The actor in float64 (the algebra tests): an output adds about OBS + 3 H terms per layer over 5 steps,
+# each below 10 in size (parameters 0.3 N(0, 1), inputs N(0, 1)); gradients sum that over 5 x 3 rows.
+ACTOR_TOL = sum_tolerance(terms=5 * (OBS + 3 * H) * 4, magnitude=10.0, dtype=F64)
+GRAD_TOL = sum_tolerance(terms=15 * 5 * (OBS + 3 * H) * 4, magnitude=10.0, dtype=F64)
 
 
 def randomise(module: torch.nn.Module, seed: int = 0) -> None:
@@ -59,7 +68,7 @@ def test_gaussian_fast_path_draws_what_sb3_draws():
     torch.manual_seed(1)
     actions, log_probs = sample_actions(mean, log_std, None)
     assert torch.equal(actions, expected)
-    torch.testing.assert_close(log_probs, expected_log_probs, rtol=0, atol=1e-6)
+    torch.testing.assert_close(log_probs, expected_log_probs, **LOG_PROB_TOL)
 
 
 def test_gaussian_fast_path_gives_the_tanh_squashed_ratio():
@@ -74,22 +83,23 @@ def test_gaussian_fast_path_gives_the_tanh_squashed_ratio():
         dist = SquashedDiagGaussianDistribution(ACT).proba_distribution(m.reshape(-1, ACT), s.reshape(-1, ACT))
         return dist.log_prob(torch.tanh(u).reshape(-1, ACT), u.reshape(-1, ACT)).reshape(6, N)
 
-    torch.testing.assert_close(
-        (new_log_prob - old_log_prob).exp(), (squashed(new_mean, new_log_std) - squashed(mean, log_std)).exp()
-    )
+    # Compared as log-ratios: an absolute error in log r is the relative error of the ratio r itself.
+    ours, theirs = new_log_prob - old_log_prob, squashed(new_mean, new_log_std) - squashed(mean, log_std)
+    torch.testing.assert_close(ours, theirs, **sum_tolerance(terms=2 * 3 * ACT, magnitude=15.0))
 
 
 # ---- the weight cache ----------------------------------------------------------------------------
-def actor_and_inputs(sharing: str = "ps", lora: bool = True, discrete: bool = True, seed: int = 0):
+def actor_and_inputs(sharing: str = "ps", lora: bool = True, discrete: bool = True, seed: int = 0,
+                     dtype: torch.dtype = torch.float32):
     torch.manual_seed(seed)
     clusters = [0, 1, 0, 1] if sharing == "seps" else None
     actor = RecurrentActor(OBS, N, ACT, discrete, H, sharing, clusters)
     if lora:
         add_lora(actor, 3)
     randomise(actor, seed)
-    obs, hidden = torch.randn(5, 3, N, OBS), torch.randn(3, N, H)
-    starts = (torch.rand(5, 3) < 0.3).float()
-    return actor, (obs, hidden, starts)
+    obs, hidden = torch.randn(5, 3, N, OBS, dtype=dtype), torch.randn(3, N, H, dtype=dtype)
+    starts = (torch.rand(5, 3) < 0.3).to(dtype)
+    return actor.to(dtype), (obs, hidden, starts)
 
 
 def outputs(actor, inputs, agents=None):
@@ -141,11 +151,11 @@ def test_cache_follows_load_state_dict_new_adapters_and_alpha():
 
 
 def test_merged_actor_equals_the_cached_lora_actor():
-    actor, inputs = actor_and_inputs()
+    actor, inputs = actor_and_inputs(dtype=F64)
     merged = merge_lora(actor)
     with torch.inference_mode():
         for a, b in zip(outputs(actor, inputs), outputs(merged, inputs), strict=True):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(a, b, **ACTOR_TOL)
 
 
 # ---- a subset of agents -------------------------------------------------------------------------
@@ -153,10 +163,10 @@ def test_merged_actor_equals_the_cached_lora_actor():
 @pytest.mark.parametrize("lora", [False, True])
 @pytest.mark.parametrize("discrete", [True, False])
 def test_subset_forward_and_gradients_equal_the_full_forward(sharing, lora, discrete):
-    actor, (obs, hidden, starts) = actor_and_inputs(sharing, lora, discrete)
+    actor, (obs, hidden, starts) = actor_and_inputs(sharing, lora, discrete, dtype=F64)
     for agents in ([2], [0, 3]):
         index = torch.tensor(agents)
-        weights = [torch.randn(t.shape) for t in outputs(actor, (obs, hidden, starts))]
+        weights = [torch.randn(t.shape, dtype=F64) for t in outputs(actor, (obs, hidden, starts))]
         full = outputs(actor, (obs, hidden, starts))
         actor.zero_grad()
         # the loss reads only the chosen columns (hidden_T: its agent axis is 1, not 2)
@@ -165,30 +175,30 @@ def test_subset_forward_and_gradients_equal_the_full_forward(sharing, lora, disc
         full_grads = {n: p.grad.clone() for n, p in actor.named_parameters() if p.grad is not None}
         sub = outputs(actor, (obs[:, :, index], hidden[:, index], starts), index)
         for f, s in zip(full, sub, strict=True):
-            torch.testing.assert_close(s, f.index_select(1 if f.dim() == 3 else 2, index), rtol=0, atol=1e-6)
+            torch.testing.assert_close(s, f.index_select(1 if f.dim() == 3 else 2, index), **ACTOR_TOL)
         actor.zero_grad()
         sub_weights = [w.index_select(1 if w.dim() == 3 else 2, index) for w in weights]
         sum((t * w).sum() for t, w in zip(sub, sub_weights, strict=True)).backward()
         for name, p in actor.named_parameters():
             if name in full_grads:
-                torch.testing.assert_close(p.grad, full_grads[name], rtol=1e-5, atol=1e-6, msg=name)
+                torch.testing.assert_close(p.grad, full_grads[name], **GRAD_TOL, msg=name)
             else:
                 assert p.grad is None or not p.grad.any(), name
 
 
 def test_subset_critic_equals_the_full_critic():
     torch.manual_seed(0)
-    critic = Critic(9, N, H)
-    state = torch.randn(5, 3, 9)
+    critic = Critic(9, N, H).to(F64)
+    state = torch.randn(5, 3, 9, dtype=F64)
     full = critic(state)
     full[..., [1, 3]].sum().backward()
     grads = [p.grad.clone() for p in critic.parameters()]
     critic.zero_grad()
     sub = critic(state, torch.tensor([1, 3]))
-    torch.testing.assert_close(sub, full[..., [1, 3]], rtol=0, atol=1e-6)
+    torch.testing.assert_close(sub, full[..., [1, 3]], **ACTOR_TOL)
     sub.sum().backward()
     for p, g in zip(critic.parameters(), grads, strict=True):
-        torch.testing.assert_close(p.grad, g, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(p.grad, g, **GRAD_TOL)
 
 
 def fill_buffer(buffer: MultiAgentRolloutBuffer, rng: np.random.Generator, random_masks: bool) -> None:

@@ -1,10 +1,12 @@
 """The continuous-action head: state-independent std = 0.5 sigmoid(p), its per-agent adapter, tanh squashing."""
 
+import copy
 import math
 
 import numpy as np
 import pytest
 import torch
+from _tolerance import sum_tolerance
 from stable_baselines3.common.distributions import DiagGaussianDistribution, SquashedDiagGaussianDistribution
 
 from sb3_lorasa.checkpoints import load_backbone
@@ -41,9 +43,10 @@ def test_std_is_state_independent_and_starts_at_0_37():
     mean_b, log_std_b, _ = policy(obs * 3 + 1, h0, starts)
     assert not torch.allclose(mean_a, mean_b)
     assert log_std_a.shape == mean_a.shape
-    torch.testing.assert_close(log_std_a, log_std_b, rtol=0, atol=0)
+    torch.testing.assert_close(log_std_a, log_std_b, rtol=0, atol=0)  # exact: the same ops on the same parameter
     expected = STD_SCALE / (1 + math.exp(-STD_LOGIT_INIT))  # 0.5 sigmoid(1) = 0.366
-    torch.testing.assert_close(log_std_a.exp(), torch.full_like(log_std_a, expected))
+    # A few float32 elementwise ops (sigmoid, scale, log, exp): a few rounding steps of 0.37.
+    torch.testing.assert_close(log_std_a.exp(), torch.full_like(log_std_a, expected), **sum_tolerance(4, 0.5))
 
 
 def test_std_stays_inside_0_and_0_5():
@@ -84,17 +87,22 @@ def test_std_adapter_is_per_agent_counted_merged_and_saved():
     assert not torch.allclose(per_agent_std[0], per_agent_std[1])
     torch.testing.assert_close(log_std, per_agent_std.expand_as(log_std))
 
-    merged = merge_lora(policy)
-    merged_mean, merged_log_std, _ = merged(obs, h0, starts)
-    torch.testing.assert_close(merged_mean, mean, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(merged_log_std, log_std, rtol=1e-6, atol=1e-6)
+    # Merged == unmerged is algebra: checked in float64, where an output of the D -> H -> GRU -> A
+    # network over 4 steps adds about 4 (D + 4 H) terms of size below 10.
+    policy64 = copy.deepcopy(policy).to(torch.float64)
+    inputs64 = [t.to(torch.float64) for t in (obs, h0, starts)]
+    merged_mean, merged_log_std, _ = merge_lora(policy64)(*inputs64)
+    mean64, log_std64, _ = policy64(*inputs64)
+    tol = sum_tolerance(terms=4 * (D + 4 * H), magnitude=10.0, dtype=torch.float64)
+    torch.testing.assert_close(merged_mean, mean64, **tol)
+    torch.testing.assert_close(merged_log_std, log_std64, **tol)
 
     state = lora_state_dict(policy)
     assert {"head.mean", "head.std_logit"} <= set(state)
     fresh = actor()
     load_backbone(fresh, {k: v for k, v in policy.state_dict().items() if ".lora_" not in k}, "test")
     load_lora_state_dict(fresh, state)
-    torch.testing.assert_close(fresh(obs, h0, starts)[1], log_std, rtol=0, atol=0)
+    torch.testing.assert_close(fresh(obs, h0, starts)[1], log_std, rtol=0, atol=0)  # same weights, same kernels
 
 
 def test_std_adapter_gets_gradients_only_from_its_agent():
@@ -130,9 +138,12 @@ def test_squashed_ratio_equals_gaussian_ratio_on_stored_pre_tanh_actions():
     def ours(mean, log_std):
         return action_distribution(mean, log_std, None).log_prob(u)
 
-    squashed_ratio = (squashed(new_mean, new_log_std) - squashed(old_mean, old_log_std)).exp()
-    our_ratio = (ours(new_mean, new_log_std) - ours(old_mean, old_log_std)).exp()
-    torch.testing.assert_close(our_ratio, squashed_ratio, rtol=1e-5, atol=1e-6)
+    # Compared as log-ratios (an absolute error in log r is the relative error of r): two log-probs of
+    # about 3 terms per dim, each below 40 in size (|u| up to 8 puts log(1 - tanh(u)^2 + 1e-6) near -14
+    # and (u - m)^2 / 2 s^2 up to about 35 at s = e^-1).
+    squashed_log_ratio = squashed(new_mean, new_log_std) - squashed(old_mean, old_log_std)
+    our_log_ratio = ours(new_mean, new_log_std) - ours(old_mean, old_log_std)
+    torch.testing.assert_close(our_log_ratio, squashed_log_ratio, **sum_tolerance(terms=2 * 3 * A, magnitude=40.0))
 
 
 def test_stored_pre_tanh_actions_keep_log_probs_finite_at_the_bounds():
@@ -143,7 +154,8 @@ def test_stored_pre_tanh_actions_keep_log_probs_finite_at_the_bounds():
     assert torch.isinf(torch.atanh(torch.tanh(u))).all()
     ours = action_distribution(mean, log_std, None).log_prob(u)
     reference = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
-    torch.testing.assert_close(ours, reference)
+    # About 3 terms per dim of size up to (12 / 0.3)^2 / 2 = 800.
+    torch.testing.assert_close(ours, reference, **sum_tolerance(terms=3 * A, magnitude=800.0))
     assert torch.isfinite(ours).all()
 
 
@@ -151,12 +163,14 @@ def test_env_actions_squash_to_the_bounds_or_clip():
     spec = EnvSpec(1, D, 1, False, 2, np.array([-0.4, -1.0], np.float32), np.array([0.4, 1.0], np.float32))
     u = torch.tensor([[[0.0, 0.0], [20.0, -20.0], [0.5, 3.0]]])
     squashed = to_env_actions(u, spec, squash=True)
-    np.testing.assert_allclose(squashed[0, 0], [0.0, 0.0], atol=1e-7)
-    np.testing.assert_allclose(squashed[0, 1], [0.4, -1.0], atol=1e-6)
-    np.testing.assert_allclose(squashed[0, 2], [0.4 * np.tanh(0.5), np.tanh(3.0)], rtol=1e-6)
+    # float32 tanh and scaling against float64 references: a few float32 rounding steps of values below 1.
+    tol = sum_tolerance(terms=4, magnitude=1.0)
+    np.testing.assert_allclose(squashed[0, 0], [0.0, 0.0], **tol)
+    np.testing.assert_allclose(squashed[0, 1], [0.4, -1.0], **tol)
+    np.testing.assert_allclose(squashed[0, 2], [0.4 * np.tanh(0.5), np.tanh(3.0)], **tol)
     clipped = to_env_actions(u, spec, squash=False)
-    np.testing.assert_allclose(clipped[0, 2], [0.4, 1.0])
-    np.testing.assert_allclose(clipped[0, 1], [0.4, -1.0])
+    np.testing.assert_allclose(clipped[0, 2], [0.4, 1.0], **tol)  # the float32 bounds themselves
+    np.testing.assert_allclose(clipped[0, 1], [0.4, -1.0], **tol)
 
 
 def test_deterministic_action_is_the_mean():

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from _tolerance import sum_tolerance
 from torch import nn
 
 from sb3_lorasa.lora import (
@@ -24,7 +25,15 @@ GROUPINGS = {  # name -> (n_groups, group_of_agent)
 }
 
 
+# The equivalence tests are about the algebra, so they run in float64 (tests/_tolerance.py).
+F64 = torch.float64
+# One output of make_linear's layer adds in_f + rank + 1 = 8 terms (x W^T, the adapter, the bias),
+# each below 10 in size (inputs are N(0, 1), the outputs about 3).
+LINEAR_TOL = sum_tolerance(terms=8, magnitude=10.0, dtype=F64)
+
+
 def make_linear(grouping: str, lora: bool, in_f: int = 5, out_f: int = 3) -> AgentLinear:
+    """A float64 layer of the given grouping, with a non-zero rank-2 adapter when `lora`."""
     torch.manual_seed(0)
     n_groups, groups = GROUPINGS[grouping]
     layer = AgentLinear(in_f, out_f, N_AGENTS, n_groups, groups)
@@ -32,7 +41,7 @@ def make_linear(grouping: str, lora: bool, in_f: int = 5, out_f: int = 3) -> Age
         layer.add_lora(rank=2, alpha=3.0)
         with torch.no_grad():  # non-zero B so the adapter term is exercised
             layer.lora_B.normal_()
-    return layer
+    return layer.to(F64)
 
 
 def loop_reference(layer: AgentLinear, x: torch.Tensor) -> torch.Tensor:
@@ -60,20 +69,25 @@ class TinyActor(nn.Module):
         return self.head(out), h
 
 
-def actor_inputs(seed: int = 1, T: int = 6, B: int = 3):
+def actor_inputs(seed: int = 1, T: int = 6, B: int = 3, dtype: torch.dtype = torch.float32):
     g = torch.Generator().manual_seed(seed)
-    x = torch.randn(T, B, N_AGENTS, 6, generator=g)
-    h0 = torch.randn(B, N_AGENTS, 8, generator=g)
-    starts = (torch.rand(T, B, generator=g) < 0.3).float()
+    x = torch.randn(T, B, N_AGENTS, 6, generator=g, dtype=dtype)
+    h0 = torch.randn(B, N_AGENTS, 8, generator=g, dtype=dtype)
+    starts = (torch.rand(T, B, generator=g) < 0.3).to(dtype)
     return x, h0, starts
+
+
+# TinyActor in float64: a step's output goes through about 6 + 8 + 8 + 8 = 30 terms of size below
+# 10 (LayerNorm, fc1, the GRU's two projections, the head), and rounding carries over its 6 steps.
+ACTOR_TOL = sum_tolerance(terms=6 * 30, magnitude=10.0, dtype=F64)
 
 
 @pytest.mark.parametrize("grouping", list(GROUPINGS))
 @pytest.mark.parametrize("lora", [False, True])
 def test_batched_forward_equals_per_agent_loop(grouping, lora):
     layer = make_linear(grouping, lora)
-    x = torch.randn(7, 2, N_AGENTS, 5)
-    torch.testing.assert_close(layer(x), loop_reference(layer, x), atol=1e-6, rtol=0)
+    x = torch.randn(7, 2, N_AGENTS, 5, dtype=F64)
+    torch.testing.assert_close(layer(x), loop_reference(layer, x), **LINEAR_TOL)
 
 
 def test_group_table_loaded_from_a_state_dict_is_used():
@@ -81,8 +95,8 @@ def test_group_table_loaded_from_a_state_dict_is_used():
     permuted = make_linear("permuted", lora=False)
     plain = make_linear("nps", lora=False)
     plain.load_state_dict(permuted.state_dict())
-    x = torch.randn(5, N_AGENTS, 5)
-    torch.testing.assert_close(plain(x), loop_reference(permuted, x), atol=1e-6, rtol=0)
+    x = torch.randn(5, N_AGENTS, 5, dtype=F64)
+    torch.testing.assert_close(plain(x), loop_reference(permuted, x), **LINEAR_TOL)
 
 
 def test_default_groups():
@@ -92,13 +106,13 @@ def test_default_groups():
 
 @pytest.mark.parametrize("grouping", list(GROUPINGS))
 def test_adding_adapters_leaves_outputs_unchanged(grouping):
-    actor = TinyActor(*GROUPINGS[grouping])
-    x, h0, starts = actor_inputs()
+    actor = TinyActor(*GROUPINGS[grouping]).to(F64)
+    x, h0, starts = actor_inputs(dtype=F64)
     before, _ = actor(x, h0, starts)
     add_lora(actor, rank=3)
     after, _ = actor(x, h0, starts)
     # Equal up to float rounding: the adapted layer uses a batched matmul instead of F.linear.
-    torch.testing.assert_close(after, before, atol=1e-6, rtol=0)
+    torch.testing.assert_close(after, before, **ACTOR_TOL)
 
 
 def test_only_adapters_train_and_each_agent_only_through_its_own_adapter():
@@ -132,39 +146,39 @@ def test_only_adapters_train_and_each_agent_only_through_its_own_adapter():
 @pytest.mark.parametrize("grouping", list(GROUPINGS))
 def test_merge_equals_unmerged_linear(grouping):
     layer = make_linear(grouping, lora=True)
-    x = torch.randn(10, N_AGENTS, 5)
+    x = torch.randn(10, N_AGENTS, 5, dtype=F64)
     merged = merge_lora(layer)
     assert merged.lora_A is None and merged.n_groups == N_AGENTS
-    torch.testing.assert_close(merged(x), layer(x), atol=1e-6, rtol=0)
+    torch.testing.assert_close(merged(x), layer(x), **LINEAR_TOL)
 
 
 def test_merge_equals_unmerged_gru_actor():
-    actor = TinyActor(*GROUPINGS["grouped"])
+    actor = TinyActor(*GROUPINGS["grouped"]).to(F64)
     add_lora(actor, rank=4, alpha=8.0)
     with torch.no_grad():
         for p in lora_parameters(actor):
             p.normal_(std=0.3)
-    x, h0, starts = actor_inputs()
+    x, h0, starts = actor_inputs(dtype=F64)
     merged = merge_lora(actor)
     assert lora_parameters(merged) == []
     (y1, h1), (y2, h2) = actor(x, h0, starts), merged(x, h0, starts)
-    torch.testing.assert_close(y1, y2, atol=1e-5, rtol=0)
-    torch.testing.assert_close(h1, h2, atol=1e-5, rtol=0)
+    torch.testing.assert_close(y1, y2, **ACTOR_TOL)
+    torch.testing.assert_close(h1, h2, **ACTOR_TOL)
 
 
 def test_agent_gru_equals_torch_gru_with_resets():
     torch.manual_seed(0)
     T, B, n_agents, n_in, hidden = 7, 3, 2, 4, 5
-    ours = AgentGRU(n_in, hidden, n_agents)
-    ref = nn.GRU(n_in, hidden)
+    ours = AgentGRU(n_in, hidden, n_agents).to(F64)
+    ref = nn.GRU(n_in, hidden).to(F64)
     with torch.no_grad():
         ref.weight_ih_l0.copy_(ours.input_proj.weight[0])
         ref.weight_hh_l0.copy_(ours.hidden_proj.weight[0])
         ref.bias_ih_l0.copy_(ours.input_proj.bias[0])
         ref.bias_hh_l0.copy_(ours.hidden_proj.bias[0])
-    x = torch.randn(T, B, n_agents, n_in)
-    h0 = torch.randn(B, n_agents, hidden)
-    starts = torch.zeros(T, B)
+    x = torch.randn(T, B, n_agents, n_in, dtype=F64)
+    h0 = torch.randn(B, n_agents, hidden, dtype=F64)
+    starts = torch.zeros(T, B, dtype=F64)
     starts[3, 0] = starts[5, 2] = starts[0, 1] = 1
     out, h_last = ours(x, h0, starts)
 
@@ -175,8 +189,10 @@ def test_agent_gru_equals_torch_gru_with_resets():
         h = h * (1 - starts[t]).repeat_interleave(n_agents).reshape(1, -1, 1)
         y, h = ref(x[t].reshape(1, B * n_agents, n_in), h)
         expected.append(y.reshape(B, n_agents, hidden))
-    torch.testing.assert_close(out, torch.stack(expected), atol=1e-6, rtol=0)
-    torch.testing.assert_close(h_last, h.reshape(B, n_agents, hidden), atol=1e-6, rtol=0)
+    # Each step adds n_in + hidden + 1 = 10 terms of size below 10, and rounding carries over T steps.
+    tol = sum_tolerance(terms=T * 10, magnitude=10.0, dtype=F64)
+    torch.testing.assert_close(out, torch.stack(expected), **tol)
+    torch.testing.assert_close(h_last, h.reshape(B, n_agents, hidden), **tol)
     assert ours(x, h0)[0].shape == (T, B, n_agents, hidden)
 
 
@@ -214,6 +230,7 @@ def test_lora_state_dict_roundtrip_and_mismatch():
     fresh.load_state_dict({k: v for k, v in actor.state_dict().items() if "lora" not in k}, strict=False)
     load_lora_state_dict(fresh, state)
     x, h0, starts = actor_inputs()
+    # Exact: the same weights through the same kernels on the same machine.
     torch.testing.assert_close(fresh(x, h0, starts)[0], actor(x, h0, starts)[0], atol=0, rtol=0)
     assert count_parameters(fresh, trainable_only=True) == count_parameters(actor, trainable_only=True)
 
@@ -266,4 +283,5 @@ def test_full_rank_delta_can_express_any_per_agent_weight():
     with torch.no_grad():
         layer.lora_A.copy_(torch.eye(3).expand(2, 3, 3))
         layer.lora_B.copy_(target - layer.weight[0])
-    torch.testing.assert_close(layer.agent_weight(), target)
+    # W + (target - W) in float32, 3 terms per entry of size below 3: a few rounding steps at most.
+    torch.testing.assert_close(layer.agent_weight(), target, **sum_tolerance(terms=3, magnitude=3.0))

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from _tolerance import sum_tolerance
 
 from sb3_lorasa.distributions import action_log_probs
 from sb3_lorasa.lora import (
@@ -20,6 +21,10 @@ from sb3_lorasa.networks import RecurrentActor, full_rank_layers
 
 N, OBS, ACT, RANK = 3, 7, 2, 8
 OPTIONS = [(init, full) for init in ("peft", "authors") for full in ("none", "std", "narrow")]
+F64 = torch.float64
+# The equivalences below are algebra, checked in float64: an output of the OBS -> 16 -> GRU -> ACT
+# actor over 4 steps adds about 4 (OBS + 4 x 16) terms of size below 10.
+ACTOR_TOL = sum_tolerance(terms=4 * (OBS + 4 * 16), magnitude=10.0, dtype=F64)
 
 
 def continuous_actor() -> RecurrentActor:
@@ -33,12 +38,12 @@ def adapted_actor(init: str, full: str) -> RecurrentActor:
     return actor
 
 
-def inputs(T: int = 4, B: int = 5):
+def inputs(T: int = 4, B: int = 5, dtype: torch.dtype = torch.float32):
     torch.manual_seed(1)
-    obs = torch.randn(T, B, N, OBS)
-    starts = torch.zeros(T, B)
+    obs = torch.randn(T, B, N, OBS, dtype=dtype)
+    starts = torch.zeros(T, B, dtype=dtype)
     starts[2, 1] = 1.0
-    return obs, torch.randn(B, N, 16), starts
+    return obs, torch.randn(B, N, 16, dtype=dtype), starts
 
 
 def perturb(actor: RecurrentActor) -> None:
@@ -60,26 +65,26 @@ def test_full_rank_choices_pick_the_narrow_layers():
 
 @pytest.mark.parametrize("init, full", OPTIONS)
 def test_switch_leaves_the_policy_unchanged(init, full):
-    actor = continuous_actor()
-    obs, h0, starts = inputs()
+    actor = continuous_actor().to(F64)
+    obs, h0, starts = inputs(dtype=F64)
     with torch.no_grad():
         before = actor(obs, h0, starts)
         add_lora(actor, RANK, None, None, init, full_rank_layers(actor, RANK, full, None))
         after = actor(obs, h0, starts)
     for a, b in zip(after, before, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+        torch.testing.assert_close(a, b, **ACTOR_TOL)
 
 
 @pytest.mark.parametrize("init, full", OPTIONS)
 def test_merged_equals_unmerged(init, full):
-    actor = adapted_actor(init, full)
+    actor = adapted_actor(init, full).to(F64)
     perturb(actor)
-    obs, h0, starts = inputs()
+    obs, h0, starts = inputs(dtype=F64)
     with torch.no_grad():
         unmerged = actor(obs, h0, starts)
         merged = merge_lora(actor)(obs, h0, starts)
     for a, b in zip(merged, unmerged, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a, b, **ACTOR_TOL)
 
 
 @pytest.mark.parametrize("init, full", OPTIONS)
@@ -147,6 +152,8 @@ def test_first_adam_step_of_full_rank_delta_equals_the_ps_step():
         ((layer(x) - target) ** 2).mean().backward()
         optimizer.step()
         steps.append(layer.agent_weight().detach() - before)
+    # Adam's first step is lr g / (|g| + eps): a last-bit difference in g, where the two backward passes
+    # sum in another order, moves it by about 1e-12 of itself, far below one float32 rounding step.
     torch.testing.assert_close(steps[1], steps[0], rtol=1e-6, atol=0)
     assert steps[0].abs().min() > 2.9e-4  # Adam's first step is lr per entry
 
@@ -156,7 +163,9 @@ def test_per_dim_log_probs_sum_to_the_joint_log_prob():
     mean, log_std, actions = torch.randn(4, N, ACT), torch.randn(4, N, ACT) * 0.3, torch.randn(4, N, ACT)
     dims = action_log_probs(mean, log_std, None, actions, per_dim=True)
     assert dims.shape == (4, N, ACT)
-    torch.testing.assert_close(dims.sum(-1), action_log_probs(mean, log_std, None, actions))
+    # About 3 terms per dim of size below 20 ((u - m)^2 / 2 s^2 with s >= e^-1, log s, the constant).
+    tol = sum_tolerance(terms=3 * ACT, magnitude=20.0)
+    torch.testing.assert_close(dims.sum(-1), action_log_probs(mean, log_std, None, actions), **tol)
 
 
 def test_figure_3_counts_follow_the_default_phase_2():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from _scripts import load_script, quick_args
+from _tolerance import sum_tolerance
 
 from sb3_lorasa.checkpoints import load_actor
 from sb3_lorasa.evaluation import evaluate
@@ -86,6 +87,10 @@ def test_batched_equals_per_env_loop(lora_run):
     states = [policy.initial_state() for _ in envs]
     batch_state = policy.initial_state(n_envs)
     starts = np.ones(n_envs, bool)
+    # A batch of 3 and a batch of 1 may add in other orders: a step's output adds about obs_dim + 4 x hidden
+    # float32 terms of size below 1 (fc1, the GRU's projections, the head), and the hidden state carries
+    # rounding over the 12 steps. Discrete actions (3m) must then be equal.
+    tol = sum_tolerance(terms=12 * (policy.spec.obs_dim + 4 * policy.actor.hidden_size))
     for step in range(12):
         batch_obs = {key: np.stack([o[key] for o in obs]) for key in obs[0]}
         batch_actions, batch_state = policy.predict(batch_obs, batch_state, episode_start=starts)
@@ -93,8 +98,8 @@ def test_batched_equals_per_env_loop(lora_run):
         assert batch_state.shape == (n_envs, policy.n_agents, policy.actor.hidden_size)
         for e, env in enumerate(envs):
             action, states[e] = policy.predict(obs[e], states[e], episode_start=starts[e])
-            np.testing.assert_allclose(batch_actions[e], action, rtol=0, atol=1e-5)
-            np.testing.assert_allclose(batch_state[e], states[e], rtol=0, atol=1e-5)
+            np.testing.assert_allclose(batch_actions[e], action, **tol)
+            np.testing.assert_allclose(batch_state[e], states[e], **tol)
             obs[e], _, terminated, truncated, _ = env.step(action)
             starts[e] = terminated or truncated
             if starts[e]:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from _scripts import ROOT, last, load_script, quick_args, read_csv
+from _tolerance import sum_tolerance
 
 from envs import make_env
 from envs.combat import combat_env
@@ -130,10 +131,14 @@ def test_a_ps_actor_runs_on_more_agents_with_the_same_weights():
     with pytest.raises(RuntimeError, match="size mismatch"):
         big.load_state_dict(small.state_dict())
     big.load_state_dict(with_own_agent_buffers(small.state_dict(), big))
-    obs = torch.randn(3, 2, 8, 12)
-    out_big = big(obs, big.initial_state(2), torch.zeros(3, 2))[0]
-    out_small = small(obs[:, :, :3], small.initial_state(2), torch.zeros(3, 2))[0]
-    torch.testing.assert_close(out_big[:, :, :3], out_small)
+    # In float64, since 8 agents' rows and 3 agents' may add in another order: a step's output adds
+    # about 12 + 8 + 4 x 64 terms of size below 10 over the 3 steps.
+    small, big, obs = small.double(), big.double(), torch.randn(3, 2, 8, 12, dtype=torch.float64)
+    starts = torch.zeros(3, 2, dtype=torch.float64)
+    out_big = big(obs, big.initial_state(2).double(), starts)[0]
+    out_small = small(obs[:, :, :3], small.initial_state(2).double(), starts)[0]
+    tol = sum_tolerance(terms=3 * (12 + 8 + 4 * 64), magnitude=10.0, dtype=torch.float64)
+    torch.testing.assert_close(out_big[:, :, :3], out_small, **tol)
 
 
 # --- the scripts across maps ---------------------------------------------------------------------
@@ -177,6 +182,8 @@ def test_rank_0_pretrained_fine_tunes_every_weight(tmp_path, source_3m):
     changed = 0
     for key, value in source["actor"].items():
         if not key.endswith(AGENT_BUFFERS):
+            # Not a rounding tolerance: a bound on how far training can move a weight, since an Adam step
+            # moves each entry by at most about lr = 1e-7, and this run takes fewer than 100 steps.
             torch.testing.assert_close(backbone["actor"][key], value, atol=1e-5, rtol=0)
             changed += not torch.equal(backbone["actor"][key], value)
     assert changed == len([k for k in source["actor"] if not k.endswith(AGENT_BUFFERS)])
