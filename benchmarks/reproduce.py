@@ -78,7 +78,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -152,6 +152,7 @@ class Grid:
     reps: int = 20_000  # bootstrap resamples of the CIs
     policy_episodes: int = 5  # episodes for the policy figures' distances
     inference_rounds: int = 3  # rounds that time each actor for the inference figure
+    paired: bool = True  # False: a LoRA method runs as one script run, not from its base run's checkpoint
 
 
 GRIDS = {
@@ -179,6 +180,9 @@ GRIDS = {
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
                   evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1, inference_rounds=1),
+    # The README's headline command as written (`--env walker3x2 --rank 8`, every other flag at its
+    # default: 1M steps, an eval of 10 episodes every 50k), beside `--rank 0`, each run on its own.
+    "headline": Grid(["walker3x2"], ["ps", "ps+lora"], [1, 2, 3], {"walker3x2": 1_000_000}, paired=False),
 }
 
 
@@ -187,7 +191,8 @@ class GridCell(Cell):
 
     def __init__(self, runs_dir: Path, g: Grid, algo: str, env: str, method: str, seed: int) -> None:
         budget = g.budgets[env]
-        super().__init__(runs_dir, algo, env, method, seed, budget, g.methods, ALL_METHODS,
+        methods = ALL_METHODS if g.paired else {name: replace(m, base=None) for name, m in ALL_METHODS.items()}
+        super().__init__(runs_dir, algo, env, method, seed, budget, g.methods, methods,
                          eval_interval=max(budget // g.evals_per_run, 1))
         episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
         self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
