@@ -133,13 +133,15 @@ from sb3_lorasa.vec_envs import (
 )
 
 ALGO = "mappo"
+DEFAULT_ENV = "walker3x2"
 
 
 @dataclass
 class Args:
-    env: str = "walker3x2"
-    """env name: a MaMuJoCo scenario (halfcheetah2x3, ant4x2, walker3x2, humanoid9|8), a combat map
-    (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2), mamujoco:<Scenario>-<conf>, or package.module:factory"""
+    env: str | None = None
+    """env name (default walker3x2; with --eval-only, the checkpoint's): a MaMuJoCo scenario (halfcheetah2x3,
+    ant4x2, walker3x2, humanoid9|8), a combat map (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2),
+    mamujoco:<Scenario>-<conf>, or package.module:factory"""
     seed: int = 1
     """seed of the run (torch, numpy, python and the envs)"""
     total_timesteps: int | None = None
@@ -235,9 +237,9 @@ class Args:
     """continue this run dir with its saved flags (only --total-timesteps may change, to extend it);
     this unpickles the saved envs, which can run code: resume only your own runs"""
     eval_only: bool = False
-    """only evaluate --checkpoint (adapters merged) and exit; on --env if one other than the default is
-    given (a PS checkpoint of another map with the same sizes: zero-shot transfer), with --max-allies /
-    --max-enemies from the flags or else from the checkpoint"""
+    """only evaluate --checkpoint (adapters merged) and exit; on --env if given (a PS checkpoint of
+    another map with the same sizes: zero-shot transfer), with --max-allies / --max-enemies from the
+    flags or else from the checkpoint"""
     checkpoint: str | None = None
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
@@ -471,6 +473,9 @@ def main(args: Args) -> Path:
             progress_bar=args.progress_bar,
             total_timesteps=args.total_timesteps or saved.total_timesteps,
         )
+
+    if args.env is None:
+        args = replace(args, env=DEFAULT_ENV)
 
     # ---- Environments ------------------------------------------------------------------------
     options = env_options(args.env, args.max_allies, args.max_enemies)

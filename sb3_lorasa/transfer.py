@@ -13,7 +13,7 @@ those are rebuilt for the new map. Per-agent tables (NPS, MTL, SePS) and adapter
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 from typing import Any
 
 from torch import nn
@@ -89,12 +89,10 @@ def load_pretrained(
 
 def eval_args(args: Any, saved: Any) -> Any:
     """The flags `--eval-only` evaluates with: the checkpoint's (`saved`, a script's `Args`), on
-    `--env` where one other than the default is given, with `--max-allies` / `--max-enemies` where
-    given (else the checkpoint's)."""
-    default_env = next(f.default for f in fields(args) if f.name == "env")
+    `--env` where given, with `--max-allies` / `--max-enemies` where given (else the checkpoint's)."""
     return replace(
         saved,
-        env=saved.env if args.env == default_env else args.env,
+        env=saved.env if args.env is None else args.env,
         max_allies=saved.max_allies if args.max_allies is None else args.max_allies,
         max_enemies=saved.max_enemies if args.max_enemies is None else args.max_enemies,
     )

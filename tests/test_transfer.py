@@ -230,6 +230,9 @@ def test_eval_only_on_another_map(tmp_path, source_3m, capsys):
     assert capsys.readouterr().out.startswith("eval (3m, ps, step 400)")
     with pytest.raises(ConfigError, match="obs_dim is 80 there, 128 here"):
         mappo.main(mappo.Args(eval_only=True, checkpoint=str(source_3m), env="3s5z"))
+    # --env is honoured whatever its value, the scripts' default training env included
+    with pytest.raises(ConfigError, match="'walker3x2' is not one"):
+        mappo.main(mappo.Args(eval_only=True, checkpoint=str(source_3m), env="walker3x2"))
 
 
 def test_a2po_pretrained_and_eval_across_maps(tmp_path, capsys):
