@@ -28,15 +28,29 @@ from collections.abc import Mapping
 from types import SimpleNamespace
 from typing import Any
 
+import farama_notifications
 import gymnasium
 import mujoco
 import numpy as np
 from gymnasium.wrappers import TimeLimit
-from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
-from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs, get_parts_and_edges
-from pettingzoo.utils.env import ParallelEnv
 
-from envs._checks import describe
+
+def _drop_adroit_notice() -> None:
+    """gymnasium-robotics prints a notice at import that its AdroitHand envs' rewards changed; this
+    package uses only its MaMuJoCo envs, so that notice alone is dropped (any other still prints)."""
+    notices = farama_notifications.notifications.get("gymnasium_robotics", {})
+    for version, text in list(notices.items()):
+        if text.startswith("AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1"):
+            del notices[version]
+
+
+_drop_adroit_notice()  # before gymnasium_robotics is first imported
+
+from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv  # noqa: E402
+from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs, get_parts_and_edges  # noqa: E402
+from pettingzoo.utils.env import ParallelEnv  # noqa: E402
+
+from envs._checks import describe  # noqa: E402
 
 # name -> (gymnasium-robotics scenario, agent_conf); walker3x2 is built from a custom factorisation.
 SCENARIOS: dict[str, tuple[str, str]] = {

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -233,3 +235,26 @@ def test_supersuit_sb3_ppo() -> None:
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, device="cpu")
     model.learn(total_timesteps=2 * 3 * 32)
     venv.close()
+
+
+NOTICE_PROBE = """
+import importlib.metadata, sys, farama_notifications as farama
+notices = farama.notifications.setdefault("gymnasium_robotics", {})
+version = importlib.metadata.version("gymnasium-robotics")
+if sys.argv[1] == "adroit" and not notices.get(version, "").startswith("AdroitHand"):
+    sys.exit(3)  # this gymnasium-robotics prints no such notice
+if sys.argv[1] == "other":
+    notices[version] = "another notice"
+import envs
+envs.make_env("walker3x2")
+"""
+
+
+@pytest.mark.parametrize("notice", ["adroit", "other"])
+def test_import_drops_only_gymnasium_robotics_adroit_notice(notice: str) -> None:
+    done = subprocess.run([sys.executable, "-c", NOTICE_PROBE, notice], capture_output=True, text=True, timeout=120)
+    if done.returncode == 3:
+        pytest.skip("this gymnasium-robotics has no AdroitHand notice")
+    assert done.returncode == 0, done.stderr
+    assert "AdroitHand" not in done.stderr
+    assert ("another notice" in done.stderr) == (notice == "other")
