@@ -247,6 +247,44 @@ def test_relative_links_resolve():
     assert not problems, "broken relative links:\n" + "\n".join(problems)
 
 
+LIST_ITEM = re.compile(r"^\s*(?:[-*+]|\d+\.)\s+\S")
+
+
+def glued_list_items(text: str) -> list[tuple[int, str]]:
+    """`(line, text)` of each list that starts on the line after a paragraph's: Python-Markdown
+    (mkdocs) needs a blank line there, or it renders the items as that paragraph's text, "- " and all."""
+    glued, in_list, previous, after_blank, fenced = [], False, "", True, False
+    for number, line in enumerate(text.splitlines(), 1):
+        if FENCE.match(line):
+            fenced = not fenced
+        if fenced or FENCE.match(line):
+            previous, after_blank = line, False
+            continue
+        if not line.strip():
+            after_blank = True
+            continue
+        if LIST_ITEM.match(line):
+            if not (in_list or after_blank or previous.lstrip().startswith("#")):
+                glued.append((number, line.strip()))
+            in_list = True
+        elif after_blank and not line.startswith((" ", "\t")):
+            in_list = False  # a paragraph after a blank line ends the list
+        previous, after_blank = line, False
+    return glued
+
+
+def test_glued_list_items_are_found():
+    assert glued_list_items("What this shows:\n- **a** b\n- c\n") == [(2, "- **a** b")]
+    assert glued_list_items("Text:\n\n- a\n  more\nlazy line\n- b\n\nNext paragraph.\n1. glued\n") == [(9, "1. glued")]
+    assert glued_list_items("# Heading\n- a\n```\ncode\n- not a list\n```\n") == []
+
+
+def test_lists_start_after_a_blank_line():
+    problems = [f"{rel(file)}:{line}: {text[:60]}" for file in markdown_files()
+                for line, text in glued_list_items(file.read_text())]
+    assert not problems, "a list glued to the paragraph before it (add a blank line):\n" + "\n".join(problems)
+
+
 def test_readme_is_short():
     lines = len(README.read_text().splitlines())
     assert lines <= README_MAX_LINES, f"README.md has {lines} lines, at most {README_MAX_LINES}: move detail to docs/"
