@@ -18,7 +18,7 @@ from typing import Any
 from pettingzoo.utils.env import ParallelEnv
 
 from envs._checks import EnvOutputError
-from envs.array_env import ArrayEnv
+from envs.array_env import ArrayEnv, without_state
 
 MAMUJOCO_SCENARIOS = ("halfcheetah2x3", "ant4x2", "walker3x2", "humanoid9|8", "humanoid9x8")
 COMBAT_MAPS = ("3m", "8m", "2s3z", "3s5z", "1c3s5z", "3s5z_vs_3s6z", "MMM", "MMM2")
@@ -86,6 +86,6 @@ def make_env(name: str, **kwargs: Any) -> ParallelEnv:
 
 
 __all__ = [
-    "ArrayEnv", "EnvOutputError", "make_env", "register", "list_envs", "is_mamujoco",
+    "ArrayEnv", "EnvOutputError", "without_state", "make_env", "register", "list_envs", "is_mamujoco",
     "MAMUJOCO_SCENARIOS", "COMBAT_MAPS",
 ]

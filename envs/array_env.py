@@ -12,6 +12,7 @@ for any single-agent env.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -19,6 +20,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
+from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from envs._checks import EnvOutputError, as_int, describe
 
@@ -44,8 +46,14 @@ class ArrayEnv(gymnasium.Env):
             gives one, else every action of that agent; a dead agent may only take the no-op 0.
     Action: `(N, act_dim)` floats (padded to the largest act dim; padded dims are ignored), or
         `(N,)` ints for discrete action spaces. Actions of dead agents are not passed on.
-    Reward: the team reward, the mean over the agents that reported one this step.
+    Reward: the team reward, the mean over the agents that reported one this step. The first step
+        whose agents' rewards differ warns once (competing teams all maximise that one mean).
     terminated: every live agent terminated (or none is left); truncated: any truncation otherwise.
+    Episode end: once a step ends the episode, nothing but reset() is asked of the env (PettingZoo
+        promises nothing about an env whose agents are all done; multiwalker's state() then crashes).
+        The terminal observation is the one that step returned; the terminal state is the last state
+        the env gave, the one before that step, unless the env says its state() stays valid after the
+        last step with the attribute `state_after_episode_end = True` (the built-in envs do).
     Info: the agents' infos merged into one dict, plus `episode = {"r", "l"}` at the episode end and
         `battle_won` if any agent reported it.
     Illegal input raises a one-line ValueError: about the whole array for a wrong shape (or a
@@ -63,6 +71,10 @@ class ArrayEnv(gymnasium.Env):
     terminated and truncated flags and does not vanish from the observations without one; an action
     mask has at most the agent's number of actions (a shorter one is zero-padded) and allows one. A failure raises
     `EnvOutputError`, one line naming the env (`name`), the step since reset, the agent and the fault.
+    So does, whatever `check_outputs`, an env this package cannot train on: one whose observations or
+    state are images (a uint8 Box of 3 or more dims: the networks are MLPs over flat vectors; the
+    message names the SuperSuit wrappers and `without_state` that fix it), one that reports an agent
+    not in `possible_agents`, and one where an agent joins after reset().
     """
 
     def __init__(self, parallel_env: ParallelEnv, name: str | None = None, check_outputs: bool = True):
@@ -77,6 +89,8 @@ class ArrayEnv(gymnasium.Env):
             "render_fps": parallel_env.metadata.get("render_fps"),
         }
 
+        self._agent_set = frozenset(self.agents)
+        _reject_images(parallel_env, self.name)
         flat = [_flattener(parallel_env.observation_space(agent)) for agent in self.agents]
         self._obs_sizes = [size for size, _ in flat]
         self._flatten = [fn for _, fn in flat]
@@ -119,6 +133,9 @@ class ArrayEnv(gymnasium.Env):
             raise ValueError("ArrayEnv needs all agents' action spaces to be Discrete or all to be 1-D Box")
 
         self._has_state = _has_state(parallel_env)
+        self._state_after_end = bool(getattr(parallel_env, "state_after_episode_end", False))
+        self._last_state = np.zeros(0, dtype=np.float32)  # the last state the env gave (see "Episode end")
+        self._rewards_differ = False  # warned about agents with different rewards
         if self._has_state:
             state_space = getattr(parallel_env, "state_space", None)
             if state_space is not None:
@@ -139,6 +156,7 @@ class ArrayEnv(gymnasium.Env):
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._set_live([])  # no agent acts before reset()
+        self._reset_agents = self._live_set  # the agents there at reset()
         self._episode_return, self._episode_length = 0.0, 0
 
     def _fail(self, agent: str | None, problem: str) -> EnvOutputError:
@@ -163,16 +181,25 @@ class ArrayEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         obs, infos = self.env.reset(seed=seed, options=options)
-        self._set_live([i for i, agent in enumerate(self.agents) if agent in obs])
         self._episode_return, self._episode_length = 0.0, 0
-        return self._observation(obs, infos, self._live_obs_fills), self._merge_infos(infos)
+        if not obs.keys() <= self._agent_set:
+            raise self._joined(obs, self._agent_set)
+        self._set_live([i for i, agent in enumerate(self.agents) if agent in obs])
+        self._reset_agents = self._live_set
+        return self._observation(obs, infos, self._live_obs_fills, False), self._merge_infos(infos)
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         live, live_agents, obs_fills = self._live, self._live_agents, self._live_obs_fills
         obs, rewards, terminations, truncations, infos = self.env.step(self._agent_actions(action))
         self._episode_length += 1
+        # More observers than agents that acted: one that is done may come back (it stays dead), no
+        # other may join.
+        if len(obs) > len(live) and not obs.keys() <= self._reset_agents:
+            raise self._joined(obs, self._reset_agents)
         if self.check_outputs:
             self._check_step(obs, rewards, terminations, truncations)
+        if not self._rewards_differ and rewards and min(rewards.values()) != max(rewards.values()):
+            self._warn_rewards_differ()
 
         reward = float(sum(rewards.values()) / len(rewards)) if rewards else 0.0
         any_truncated = any(truncations.values())
@@ -195,7 +222,26 @@ class ArrayEnv(gymnasium.Env):
         info = self._merge_infos(infos)
         if terminated or truncated:
             info["episode"] = {"r": self._episode_return, "l": self._episode_length}
-        return self._observation(obs, infos, obs_fills), reward, terminated, truncated, info
+        return self._observation(obs, infos, obs_fills, terminated or truncated), reward, terminated, truncated, info
+
+    def _joined(self, obs: dict, allowed: frozenset) -> EnvOutputError:
+        """The error for the observation of an agent not in `allowed`."""
+        agent = next(a for a in obs if a not in allowed)
+        problem = "is not in possible_agents" if agent not in self._agent_set else "joined after reset()"
+        return self._fail(agent, f"{problem}; this package trains a fixed team of agents: list every agent in "
+                                 "possible_agents and have each observe from reset() on (a no-op until it joins)")
+
+    def _warn_rewards_differ(self) -> None:
+        # One message per env name, from one place (step), so Python's default filter shows it once
+        # however many ArrayEnvs of that env there are (training's, evaluation's).
+        self._rewards_differ = True
+        warnings.warn(
+            f"env {self.name!r} gives its agents different rewards: every agent is trained on the team reward, "
+            "their mean, which is right for a team with local reward terms and wrong for competing teams "
+            "(docs/envs/custom.md)",
+            UserWarning,
+            stacklevel=2,
+        )
 
     def _check_step(self, obs: dict, rewards: dict, terminations: dict, truncations: dict) -> None:
         """The flags and rewards of a step (observations are checked as they are filled in)."""
@@ -220,9 +266,10 @@ class ArrayEnv(gymnasium.Env):
             return f"observation has shape {array.shape}, expected {size} values"
         return None
 
-    def _observation(self, obs: dict, infos: dict, obs_fills: list[tuple]) -> dict[str, np.ndarray]:
+    def _observation(self, obs: dict, infos: dict, obs_fills: list[tuple], ended: bool) -> dict[str, np.ndarray]:
         """Fresh arrays for this step (callers may keep them); `obs_fills` are those of the agents
-        that acted, whose (final) obs are reported."""
+        that acted, whose (final) obs are reported. Once the episode `ended`, the env is not asked
+        for its state (see the class docstring)."""
         # One buffer holds the observations and the state, so one call finds a NaN or inf in either.
         n_obs = self.n_agents * self.obs_dim
         values = np.zeros(n_obs + (self.state_dim if self._has_state else 0), dtype=np.float32)
@@ -246,7 +293,10 @@ class ArrayEnv(gymnasium.Env):
                     if not check:
                         raise
                     raise self._fail(agent, f"observation {describe(x)} does not fit its space: {err}") from None
-        if self._has_state:
+        if self._has_state and ended and not self._state_after_end:
+            state = values[n_obs:]
+            state[:] = self._last_state
+        elif self._has_state:
             raw_state = self.env.state()
             if np.size(raw_state) != self.state_dim:
                 raise self._fail(None, f"state has {np.size(raw_state)} values, expected {self.state_dim}")
@@ -255,6 +305,7 @@ class ArrayEnv(gymnasium.Env):
                 state[:] = np.ravel(raw_state)
             except (TypeError, ValueError):
                 raise self._fail(None, f"state {describe(raw_state)} is not an array of real numbers") from None
+            self._last_state = state
         else:
             state = obs_array.reshape(-1)
         if check and not np.isfinite(values).all():
@@ -362,6 +413,43 @@ class ArrayEnv(gymnasium.Env):
 
     def close(self) -> None:
         self.env.close()
+
+
+def _is_image(space: spaces.Space) -> bool:
+    return isinstance(space, spaces.Box) and space.dtype == np.uint8 and len(space.shape) >= 3
+
+
+def _reject_images(env: ParallelEnv, name: str) -> None:
+    """EnvOutputError, one line, for an env whose observations or state are images, saying what to do."""
+    agent = next((a for a in env.possible_agents if _is_image(env.observation_space(a))), None)
+    state_space = getattr(env, "state_space", None) if _has_state(env) else None
+    state_is_image = state_space is not None and _is_image(state_space)
+    if agent is None and not state_is_image:
+        return
+    fixes = []
+    if agent is not None:
+        shape = env.observation_space(agent).shape
+        what = f"agent {agent!r} observes images of shape {shape} ({math.prod(shape):,} inputs)"
+        fixes.append("shrink and flatten them with SuperSuit in your factory: supersuit.color_reduction_v0(env, "
+                     "'full'), resize_v1(env, 40, 24), dtype_v0(env, numpy.float32), normalize_obs_v0(env), "
+                     "flatten_v0(env)")
+    else:
+        what = f"its state() is an image of shape {state_space.shape} ({math.prod(state_space.shape):,} inputs)"
+    if state_is_image:
+        fixes.append("wrap it in envs.without_state(env) so the critic sees the agents' observations instead of "
+                     "the image state()")
+    raise EnvOutputError(f"env {name!r}: {what}, and this package's networks are MLPs over flat vectors: "
+                         f"{'; '.join(fixes)} (docs/envs/custom.md, 'Pixel observations')")
+
+
+class _WithoutState(BaseParallelWrapper):
+    state = ParallelEnv.state  # the base one: ArrayEnv sees no state()
+
+
+def without_state(env: ParallelEnv) -> ParallelEnv:
+    """`env` with no state(): ArrayEnv then gives the critic the agents' observations, concatenated.
+    For an env whose state() is an image, once its observations have been made small."""
+    return _WithoutState(env)
 
 
 def _has_state(env: ParallelEnv) -> bool:

@@ -245,6 +245,7 @@ class CombatEnv(ParallelEnv):
     and refuse a checkpoint of other ones)."""
 
     metadata = {"name": "combat_v0", "render_modes": ["rgb_array"], "render_fps": 8}
+    state_after_episode_end = True  # state() reads the units, which stay as the last step left them (ArrayEnv)
 
     def __init__(
         self,

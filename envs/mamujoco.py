@@ -140,6 +140,7 @@ class MaMuJoCoEnv(ParallelEnv):
     """
 
     metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "name": "mamujoco", "is_parallelizable": True}
+    state_after_episode_end = True  # state() is the last step's single-agent observation (ArrayEnv)
 
     def __init__(
         self,

@@ -51,7 +51,8 @@ class FaultyEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.agents, self.t = list(self.possible_agents), 0
+        # "joins": b is missing at reset and observes at step `at`
+        self.agents, self.t = (["a"] if self.fault == "joins" else list(self.possible_agents)), 0
         return self._observe()
 
     def _observe(self):
@@ -85,6 +86,10 @@ class FaultyEnv(ParallelEnv):
             rewards["a"] = float("nan")
         if self.faulting("no_flags"):
             del truncations["b"]
+        if self.faulting("joins") or self.faulting("stranger"):  # b, or an agent nobody declared
+            joiner = "b" if self.fault == "joins" else "stranger"
+            obs[joiner], rewards[joiner], infos[joiner] = obs["a"].copy(), 0.0, {}
+            terminations[joiner] = truncations[joiner] = False
         if self.faulting("vanish"):
             del obs["b"], rewards["b"], terminations["b"], truncations["b"], infos["b"]
             self.agents = ["a"]
@@ -94,7 +99,7 @@ class FaultyEnv(ParallelEnv):
 
 
 FAULTS = ("nan_obs", "obs_shape", "obs_dtype", "nan_state", "state_shape", "nan_reward", "no_flags", "vanish",
-          "mask_shape", "mask_empty", "raise", "sigkill")
+          "joins", "stranger", "mask_shape", "mask_empty", "raise", "sigkill")
 
 
 def _factory(fault: str):

@@ -12,8 +12,11 @@ from pettingzoo import ParallelEnv
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from envs import ArrayEnv
+from envs import ArrayEnv, EnvOutputError, without_state
 from envs.mamujoco import mamujoco_env
+
+# TinyEnv's agents get rewards 1, 2 and 3: the warning about it is tested once, below.
+pytestmark = pytest.mark.filterwarnings("ignore:env .* gives its agents different rewards")
 
 
 class TinyEnv(ParallelEnv):
@@ -141,7 +144,7 @@ def test_observations_masks_dead_agents_and_rewards():
     assert rewards == [2.0, 2.0, 2.0, 1.5, 1.5, 1.5]
     assert info["episode"] == {"r": pytest.approx(sum(rewards)), "l": 6}
     assert info["battle_won"] is False and info["t"] == 6
-    np.testing.assert_array_equal(obs["state"], [6, 0])
+    np.testing.assert_array_equal(obs["state"], [5, 2])  # the env is not asked after the end: its last state
 
 
 def test_all_dead_is_termination_with_battle_won():
@@ -385,3 +388,166 @@ def test_returned_arrays_are_fresh_each_step():
     for obs, copy in zip(held[:-1], snapshot[:-1], strict=True):
         for key in obs:
             np.testing.assert_array_equal(obs[key], copy[key])
+
+
+ENV_METHODS = ("reset", "step", "state", "render", "close", "observation_space", "action_space")
+
+
+class EndingTinyEnv(TinyEnv):
+    """TinyEnv that logs its method calls and whose state() raises once every agent is done, as
+    multiwalker's does (its walkers are gone then)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.calls: list[str] = []
+
+    def __getattribute__(self, name):
+        if name in ENV_METHODS:
+            object.__getattribute__(self, "calls").append(name)
+        return object.__getattribute__(self, name)
+
+    def state(self):
+        if self.t and not self.agents:
+            raise AttributeError("'NoneType' object has no attribute 'position'")
+        return super().state()
+
+
+@pytest.mark.parametrize("ending, last_state", [(dict(all_die_at=2), [1, 3]), (dict(limit=4), [3, 2])])
+def test_nothing_but_reset_is_asked_after_the_episode_end(ending, last_state):
+    tiny = EndingTinyEnv(**ending)
+    venv = DummyVecEnv([lambda: ArrayEnv(tiny)])
+    venv.reset()
+    for _ in range(3):  # episodes, auto-reset by the vec env
+        tiny.calls.clear()
+        while True:
+            _, _, dones, infos = venv.step(np.array([[1, 1, 1]]))
+            if dones[0]:
+                break
+        ending_step = len(tiny.calls) - 1 - tiny.calls[::-1].index("step")
+        assert tiny.calls[ending_step:] == ["step", "reset", "state"]  # the next episode's first state
+        # The terminal state is the last one the env gave, from before the ending step.
+        np.testing.assert_array_equal(infos[0]["terminal_observation"]["state"], last_state)
+        assert infos[0]["terminal_observation"]["alive"].any() == ("limit" in ending)
+
+
+def test_an_env_whose_state_stays_valid_gives_the_terminal_state():
+    tiny = TinyEnv(limit=4)
+    tiny.state_after_episode_end = True
+    env = ArrayEnv(tiny)
+    env.reset(seed=0)
+    for _ in range(4):
+        obs, _, _, truncated, _ = env.step(np.array([1, 1, 1]))
+    assert truncated
+    np.testing.assert_array_equal(obs["state"], [4, 0])
+
+
+def test_images_are_refused_with_what_to_do():
+    tiny = TinyEnv()
+    tiny._obs_spaces["b"] = spaces.Box(0, 255, (8, 8, 3), np.uint8)
+    with pytest.raises(EnvOutputError, match=r"agent 'b' observes images of shape \(8, 8, 3\) \(192 inputs\).*"
+                                             r"supersuit.color_reduction_v0.*flatten_v0") as caught:
+        ArrayEnv(tiny, name="pixels")
+    assert "\n" not in str(caught.value) and "without_state" not in str(caught.value)
+
+    tiny = TinyEnv()
+    tiny.state_space = spaces.Box(0, 255, (4, 4, 3), np.uint8)
+    with pytest.raises(EnvOutputError, match=r"state\(\) is an image of shape \(4, 4, 3\).*without_state"):
+        ArrayEnv(tiny)
+    env = ArrayEnv(without_state(tiny))  # the critic then sees the observations
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs["state"], obs["obs"].ravel())
+    assert env.step(np.array([1, 1, 1]))[0]["state"].shape == (12,)
+
+    tiny = TinyEnv()  # feature grids of floats, as pursuit's 7x7x3, are no images
+    tiny._obs_spaces["b"] = spaces.Box(0.0, 30.0, (7, 7, 3), np.float32)
+    assert ArrayEnv(tiny).obs_dim == 147
+
+
+class JoiningTinyEnv(TinyEnv):
+    """TinyEnv where `joiner` observes at step 2 (the env expects no action from it); it is missing at
+    reset unless `at_reset`. "stranger" is an agent outside possible_agents."""
+
+    def __init__(self, joiner="c", at_reset=False, **kwargs):
+        super().__init__(**kwargs)
+        self.joiner, self.at_reset = joiner, at_reset
+        self._obs_spaces["stranger"] = self._obs_spaces["a"]
+
+    def reset(self, seed=None, options=None):
+        obs, infos = super().reset(seed, options)
+        if not self.at_reset and self.joiner in obs:
+            self.agents.remove(self.joiner)
+            del obs[self.joiner], infos[self.joiner]
+        return obs, infos
+
+    def step(self, actions):
+        obs, rewards, terminations, truncations, infos = super().step(actions)
+        if self.t == 2:
+            obs[self.joiner] = np.zeros(self._obs_spaces[self.joiner].shape, np.float32)
+            rewards[self.joiner] = 0.0
+            terminations[self.joiner] = truncations[self.joiner] = False
+        return obs, rewards, terminations, truncations, infos
+
+
+@pytest.mark.parametrize("joiner, problem", [("c", r"joined after reset\(\)"),
+                                             ("stranger", "is not in possible_agents")])
+def test_agents_that_join_mid_episode_are_refused(joiner, problem):
+    env = ArrayEnv(JoiningTinyEnv(joiner, die_at=None), name="joining")
+    env.reset(seed=0)
+    env.step(np.array([1, 1, 0]))
+    with pytest.raises(EnvOutputError, match=f"env 'joining', step 2, agent '{joiner}': {problem}; .*possible_agents"):
+        env.step(np.array([1, 1, 0]))
+
+
+def test_a_stranger_at_reset_is_refused():
+    class StrangerAtReset(TinyEnv):
+        def reset(self, seed=None, options=None):
+            obs, infos = super().reset(seed, options)
+            return {**obs, "stranger": obs["a"]}, infos
+
+    with pytest.raises(EnvOutputError, match="env 'odd', reset, agent 'stranger': is not in possible_agents"):
+        ArrayEnv(StrangerAtReset(), name="odd").reset(seed=0)
+
+
+def test_an_agent_that_comes_back_stays_dead():
+    tiny = JoiningTinyEnv("c", at_reset=True, die_at=1)  # c dies at step 1 and observes again at step 2
+    env = ArrayEnv(tiny)
+    env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([1, 1, 0]))
+    np.testing.assert_array_equal(obs["alive"], [1, 1, 0])
+    assert "c" not in tiny.received[-1]
+
+
+def test_agents_with_different_rewards_warn_once():
+    env = ArrayEnv(TinyEnv(limit=3), name="mixed")  # rewards 1, 2, 3
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="env 'mixed' gives its agents different rewards: .* their mean") as caught:
+        for _ in range(5):
+            if env.step(np.array([1, 1, 1]))[3]:
+                env.reset()
+    assert len([w for w in caught if "different rewards" in str(w.message)]) == 1
+
+    class SameRewards(TinyEnv):
+        def step(self, actions):
+            obs, rewards, terminations, truncations, infos = super().step(actions)
+            return obs, dict.fromkeys(rewards, 1.0), terminations, truncations, infos
+
+    env = ArrayEnv(SameRewards(limit=3))
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(2):
+            env.step(np.array([1, 1, 1]))
+
+
+def test_the_built_in_envs_give_their_own_terminal_state():
+    # walker3x2 falls within a few dozen random steps; its state() is valid after that last step.
+    env = ArrayEnv(mamujoco_env("walker3x2"))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(1000):
+        obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        if terminated or truncated:
+            break
+    assert terminated
+    np.testing.assert_array_equal(obs["state"], env.env.state().astype(np.float32))

@@ -26,6 +26,8 @@ ENV_FAULTS = {  # fault -> what the one-line error says after "env 'faulty', ste
     "nan_reward": "agent 'a': reward nan is not a finite number",
     "no_flags": "agent 'b': no truncated flag for an agent that acted",
     "vanish": "agent 'b': vanished from the observations without terminating or truncating",
+    "joins": "agent 'b': joined after reset(); this package trains a fixed team of agents",
+    "stranger": "agent 'stranger': is not in possible_agents; this package trains a fixed team of agents",
     "mask_shape": "agent 'a': action mask has shape (5,), expected (3,): one entry per action",
     "mask_empty": "agent 'b': action mask allows no action",
 }
