@@ -53,7 +53,8 @@ Implementation details (the numbers mark the code below):
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
      normaliser, RNG states, counters and (with any --vec-env but subproc) the envs themselves,
-     so a resumed run continues exactly. backbone.pt / adapters.pt hold only tensors and plain
+     so a resumed run continues exactly (envs that pickle as their constructor arguments, as
+     PettingZoo's own do, start new episodes). backbone.pt / adapters.pt hold only tensors and plain
      data, read with torch.load(weights_only=True); only `--resume` unpickles the envs (envs.pkl),
      so resume only your own runs. The run folder's metadata.json and every checkpoint record the
      flags, package versions, git commit and hardware; resume / pretrained warn when versions differ.
@@ -656,7 +657,7 @@ def main(args: Args) -> Path:
         wandb.init(project=args.wandb_project_name, name=run_dir.name, config=asdict(args), sync_tensorboard=True)
 
     # ---- Vectorised envs (restored exactly on resume) ---------------------------------------------
-    if env_state is not None:  # saved for every vec env but subproc
+    if env_state is not None:  # saved for every vec env but subproc, unless the envs pickle afresh
         vec_env = restore_vec_env(env_state["envs"], args.seed)
         next_obs, next_starts = env_state["next_obs"], env_state["next_starts"]
         hidden = torch.as_tensor(env_state["hidden"], device=device)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 from gymnasium import spaces
+from gymnasium.utils import EzPickle
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import envs
@@ -132,12 +133,21 @@ def _combat_env(env_id: str, options: dict[str, Any]) -> Any | None:
 
 def env_snapshot(vec_env: VecEnv) -> Any | None:
     """What a checkpoint pickles to restore `vec_env` exactly (`--resume`), None where that is not
-    possible (SubprocVecEnv: its envs live in other processes)."""
+    possible (SubprocVecEnv: its envs live in other processes; envs that pickle as their constructor
+    arguments, see `_pickles_afresh`). Without one, a resumed run starts new episodes."""
     if isinstance(vec_env, DummyVecEnv):
-        return vec_env.envs
+        return None if any(_pickles_afresh(env) for env in vec_env.envs) else vec_env.envs
     from envs.vec_combat import VecCombatEnv
 
     return vec_env if isinstance(vec_env, VecCombatEnv) else None
+
+
+def _pickles_afresh(env: Any) -> bool:
+    """Whether the PettingZoo env under an `ArrayEnv` pickles as its constructor arguments (gymnasium's
+    EzPickle, as PettingZoo's and mpe2's envs do, whose Box2D worlds and pygame surfaces cannot be
+    pickled): its copy is a new env that has not been reset, not the episode in progress."""
+    inner = getattr(getattr(env, "env", None), "unwrapped", None)
+    return isinstance(inner, EzPickle) and type(inner).__getstate__ is EzPickle.__getstate__
 
 
 def restore_vec_env(snapshot: Any, seed: int) -> VecEnv:

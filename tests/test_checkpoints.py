@@ -263,3 +263,23 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(tmp_path, env):
     for row in resumed_rows:
         for key in ("losses/policy_loss", "losses/value_loss", "losses/approx_kl", "phase"):
             assert row[key] == straight_rows[row["time/total_timesteps"]][key], (row["time/total_timesteps"], key)
+
+
+def test_envs_that_pickle_as_their_constructor_arguments_are_not_snapshotted():
+    """gymnasium's EzPickle (PettingZoo's and mpe2's envs) rebuilds an unpickled env from its
+    arguments, not reset: a resumed run starts new episodes instead of stepping that copy."""
+    from faulty_envs import FaultyEnv
+    from gymnasium.utils import EzPickle
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from envs import ArrayEnv
+    from sb3_lorasa.vec_envs import env_snapshot
+
+    class RebuiltEnv(FaultyEnv, EzPickle):
+        def __init__(self):
+            FaultyEnv.__init__(self)
+            EzPickle.__init__(self)
+
+    plain = DummyVecEnv([lambda: ArrayEnv(FaultyEnv())])
+    assert env_snapshot(plain) == plain.envs
+    assert env_snapshot(DummyVecEnv([lambda: ArrayEnv(FaultyEnv()), lambda: ArrayEnv(RebuiltEnv())])) is None
