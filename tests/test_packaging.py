@@ -2,8 +2,8 @@
 building after 2027-02-18."""
 
 import importlib.metadata
-import tomllib
 
+import tomllib
 from _scripts import ROOT
 
 
