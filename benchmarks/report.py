@@ -8,6 +8,7 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
                           bootstrap resamples, the ablations), so that `--check` can recompute them
     aggregate.md          per env and method: seeds, IQM and mean of the score with 95% CIs, final eval
     claims.md             each paper claim, what we measured with its CI, and a verdict
+    seeds.md              per env: each method's per-seed scores, IQM [95% CI] and P(method > PS)
     learning_curves.png   per env: IQM over seeds at each eval step with a 95% CI band, one line per method
     aggregate_scores.png  per env: IQM and mean of the score with 95% CIs
     params_vs_agents.png  trainable actor parameters against the number of agents (paper Fig. 3)
@@ -251,10 +252,11 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
     return "\n".join(lines)
 
 
-def rows_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], header: str = "phase 2") -> str:
-    """Rows against PS (the phase-2 ablation, the switch points): per env, PS continued and each row
-    (`{label: method}`) with its per-seed scores, IQM [95% CI], P(row > PS) and the policy entropy at
-    the last eval (mean over seeds)."""
+def rows_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], header: str = "phase 2",
+               ps_label: str = "PS continued") -> str:
+    """Rows against PS (the phase-2 ablation, the switch points, every method): per env, PS (`ps_label`)
+    and each row (`{label: method}`) with its per-seed scores, IQM [95% CI], P(row > PS) and the policy
+    entropy at the last eval (mean over seeds)."""
     by_key = scores(runs)
     entropy: dict = defaultdict(list)
     for run in runs:
@@ -267,7 +269,7 @@ def rows_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], head
         if not present or "ps" not in by_method:
             continue
         digits = 2 if max(abs(agg[key][m]["iqm"][0]) for m in by_method) < 10 else 0
-        for label, method in [("PS continued", "ps"), *present]:
+        for label, method in [(ps_label, "ps"), *present]:
             seeds = ", ".join(f"{v:.{digits}f}" for v in by_method[method])
             p = "" if method == "ps" else fmt(improvement(by_method[method], by_method["ps"], reps))
             ent = entropy.get((*key, method))
@@ -318,6 +320,9 @@ def make_tables(runs: list[Run], reps: int, ablations: dict[str, dict]) -> tuple
     """The aggregate and the markdown tables of a grid: {file name: text}."""
     agg = aggregate(runs, reps)
     tables = {"aggregate.md": aggregate_table(runs, agg), "claims.md": claims(runs, agg, reps, ablations)}
+    methods = {m: m for m in dict.fromkeys(r.method for r in runs) if m != "ps"}
+    if seeds := rows_table(runs, agg, reps, methods, header="method", ps_label="ps"):
+        tables["seeds.md"] = seeds
     if phase2 := rows_table(runs, agg, reps, ablations["phase2"]):
         tables["phase2.md"] = phase2
     switches = {f"PS+LoRA, switch at {s}": m for s, m in ablations["switch"].items()}

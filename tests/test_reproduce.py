@@ -37,6 +37,11 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
     assert "| PS+LoRA beats PS | mappo / 3m | P(ps+lora > ps) = " in claims
     assert all(row.endswith("| too few seeds (2) |") for row in claims.splitlines()[2:])  # 2 seeds: no verdict
     assert "IQM score [95% CI]" in (out / "aggregate.md").read_text()
+    seeds = (out / "seeds.md").read_text().splitlines()[2:]  # one row per env and method, 2 seeds' scores each
+    assert [row.split(" | ")[:2] for row in seeds] == [["| mappo / 3m", "ps"], ["| mappo / 3m", "ps+lora"],
+                                                       ["| mappo / halfcheetah2x3", "ps"],
+                                                       ["| mappo / halfcheetah2x3", "ps+lora"]]
+    assert all(len(row.split(" | ")[2].split(", ")) == 2 for row in seeds)
     assert "| 3m | " in (out / "inference.md").read_text()
 
     logs = {p: p.stat().st_mtime for p in runs.glob("*.log")}
