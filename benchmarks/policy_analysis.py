@@ -8,7 +8,10 @@
 2. Sparsity: % of |entries| >= each of 100 evenly spaced thresholds between the array's min and
    max, for the shared weights and for the LoRA deltas of the adapted layers (the paper's figure);
    printed at 10 of the 100 thresholds.
-3. Wasserstein distances between the agents' action distributions, from episodes of the merged
+3. Spectra of the deltas (beyond the paper): per adapted layer and agent, the rank whose singular
+   values hold 90% of ||dW_i||_F^2, against the adapter's rank r; `--spectra-figure PATH` draws the
+   singular values of every agent's delta, one panel per layer.
+4. Wasserstein distances between the agents' action distributions, from episodes of the merged
    policy (sampled actions unless --deterministic; see sb3_lorasa/analysis.py).
 
 Works on checkpoints of algos/mappo_lora.py and algos/a2po_lora.py; a checkpoint from before the
@@ -27,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file fr
 
 import numpy as np
 
-from sb3_lorasa.analysis import action_distances, layer_norms, load_actor, sparsity_comparison
+from sb3_lorasa.analysis import action_distances, delta_spectra, layer_norms, load_actor, sparsity_comparison
 from sb3_lorasa.errors import ConfigError
 
 SUMMARY_POINTS = 10  # thresholds of the 100 shown in the sparsity table
@@ -81,6 +84,48 @@ def sparsity_table(curves: dict[str, tuple[np.ndarray, np.ndarray]], n_threshold
     return markdown_table(header, rows)
 
 
+def spectra_table(spectra: dict[str, dict[str, np.ndarray]]) -> str:
+    rows = []
+    for name, v in spectra.items():
+        s = v["singular_values"]
+        top_share = (s[:, 0] ** 2 / np.maximum((s**2).sum(-1), 1e-300)).mean()
+        rows.append([name, PAPER_NAMES.get(name, ""), str(v["rank"] or "full"), str(s.shape[1]),
+                     " / ".join(str(int(k)) for k in v["energy_rank"]), f"{top_share:.2f}"])
+    return markdown_table(["layer", "paper", "r", "min(out, in)", "90%-energy rank (agent 0 / 1 / ...)",
+                           "energy in the top direction (mean over agents)"], rows)
+
+
+def plot_spectra(spectra: dict[str, dict[str, np.ndarray]], title: str, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(spectra)
+    cols = min(len(names), 4)
+    rows = (len(names) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names, strict=False):
+        s = spectra[name]["singular_values"]
+        for i, agent in enumerate(s):
+            ax.plot(np.arange(1, len(agent) + 1), agent, marker="o", ms=3, label=f"agent {i}")
+        rank = spectra[name]["rank"]
+        ax.set_title(f"{name} (r = {rank or 'full'})", fontsize=9)
+        ax.set_xlabel("k", fontsize=8)
+        ax.set_yscale("symlog", linthresh=1e-4)
+        ax.set_xlim(0.5, (rank or len(s[0])) + 0.5)  # beyond r the singular values are zero
+    for ax in axes.flat[len(names):]:
+        ax.axis("off")
+    axes.flat[0].set_ylabel("singular value of dW_i")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def distance_table(dist: np.ndarray) -> str:
     n = dist.shape[0]
     rows = [[f"agent {i}"] + [f"{dist[i, j]:.4f}" for j in range(n)] for i in range(n)]
@@ -95,6 +140,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="env reset seeds seed, seed+1, ... and sampling seed")
     parser.add_argument("--deterministic", action="store_true", help="greedy actions instead of sampled ones")
     parser.add_argument("--thresholds", type=int, default=100, help="number of sparsity thresholds")
+    parser.add_argument("--spectra-figure", type=Path, help="write the deltas' singular values as a PNG here")
     args = parser.parse_args()
     if args.episodes < 1 or args.thresholds < 1:
         sys.exit("error: --episodes and --thresholds must be >= 1")
@@ -118,6 +164,14 @@ def main() -> None:
     which = "adapted" if adapted else "adaptable (no adapters yet)"
     print(f"## Sparsity: % of |weights| >= threshold ({args.thresholds} thresholds from min to max, {which} layers)\n")
     print(sparsity_table(curves, args.thresholds) + "\n")
+
+    spectra = delta_spectra(actor)
+    if spectra:
+        print("## Spectra of the deltas: the rank that holds 90% of ||dW_i||_F^2\n")
+        print(spectra_table(spectra) + "\n")
+        if args.spectra_figure:
+            title = f"{arch['env']}, {method}, step {backbone.get('global_step', '?')}: singular values of dW_i"
+            print(f"wrote {plot_spectra(spectra, title, args.spectra_figure)}\n")
 
     mode = "greedy" if args.deterministic else "sampled"
     print(f"## Wasserstein distances between agents' action distributions ({args.episodes} episodes, {mode})\n")

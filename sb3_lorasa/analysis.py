@@ -3,6 +3,7 @@
     actor, backbone = load_actor("runs/<run>")        # backbone + adapters, as `--eval-only` builds it
     layer_norms(actor)                                # Frobenius norms per layer (shared, merged, delta)
     sparsity_comparison(actor)                        # % of |weights| >= 100 thresholds, shared vs delta
+    delta_spectra(actor)                              # singular values of each dW_i, the rank of 90% energy
     action_distances(actor, "3m", episodes=10)        # (N, N) Wasserstein distances between agents
     actor_sizes(spec, rank=8, clusters=[0, 0, 1])     # (total, trainable) actor parameters per method
 
@@ -36,6 +37,8 @@ __all__ = [
     "sparsity_curve",
     "weight_values",
     "sparsity_comparison",
+    "delta_spectra",
+    "energy_rank",
     "pairwise_wasserstein",
     "collect_actions",
     "action_distances",
@@ -75,6 +78,37 @@ def layer_norms(actor: torch.nn.Module) -> dict[str, dict[str, float]]:
             "delta": mean_norm(delta),
             "rank": layer.lora_rank,
         }
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# Spectra of the deltas (beyond the paper: how much of rank r each agent uses)
+# ----------------------------------------------------------------------------------------------
+def energy_rank(singular_values: np.ndarray, energy: float = 0.9) -> np.ndarray:
+    """The smallest k whose k largest singular values hold `energy` of sum(s^2) (the squared
+    Frobenius norm), per row of `singular_values` `(..., k)` sorted in descending order; 0 for a
+    zero delta."""
+    if not 0 < energy <= 1:
+        raise ValueError(f"energy_rank: energy must be in (0, 1], got {energy}")
+    s2 = np.asarray(singular_values, dtype=np.float64) ** 2
+    total = s2.sum(-1, keepdims=True)
+    # a relative slack of 1e-12 so that a spectrum meeting the energy exactly is not pushed one rank up
+    held = np.cumsum(s2, -1) >= energy * total * (1 - 1e-12)
+    return np.where(total[..., 0] > 0, held.argmax(-1) + 1, 0)
+
+
+@torch.no_grad()
+def delta_spectra(actor: torch.nn.Module, energy: float = 0.9) -> dict[str, dict[str, np.ndarray]]:
+    """Per adapted layer, the singular values of each agent's delta dW_i and the rank that holds
+    `energy` of its squared Frobenius norm: `{layer: {"singular_values": (N, min(out, in)),
+    "energy_rank": (N,), "rank": r}}` in forward order (`rank` 0 marks a full-rank delta). An agent
+    whose energy rank sits well below r trained fewer directions than its adapter allows."""
+    result = {}
+    for name, layer in agent_layers(actor).items():
+        if not layer.adapted:
+            continue
+        s = torch.linalg.svdvals(layer.delta_weight().detach().double()).cpu().numpy()
+        result[name] = {"singular_values": s, "energy_rank": energy_rank(s, energy), "rank": layer.lora_rank}
     return result
 
 

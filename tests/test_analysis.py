@@ -10,6 +10,8 @@ from torch import nn
 from sb3_lorasa.analysis import (
     action_distances,
     collect_actions,
+    delta_spectra,
+    energy_rank,
     layer_norms,
     load_actor,
     pairwise_wasserstein,
@@ -62,6 +64,32 @@ def test_layer_norms_closed_form_grouped_weight():
     assert n["delta"] == pytest.approx(6.0)
     # W[1] + dW_0 = [[2,0,0],[0,4,0]] (sqrt 20), W[0] + dW_1 = [[1,2,0],[0,6,10]] (sqrt 141)
     assert n["merged"] == pytest.approx((math.sqrt(20) + math.sqrt(141)) / 2)
+
+
+def test_energy_rank_closed_form():
+    spectra = np.array([[3.0, 1.0, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [2.0, 2.0, 1.0]])
+    # 9 of 10 is exactly 90%; equal values need all three; a zero delta has rank 0; 8 of 9 < 90%
+    assert energy_rank(spectra).tolist() == [1, 3, 0, 3]
+    assert energy_rank(spectra, energy=0.85).tolist() == [1, 3, 0, 2]
+    with pytest.raises(ValueError, match="energy"):
+        energy_rank(spectra, energy=0.0)
+
+
+def test_delta_spectra_of_known_deltas():
+    low = hand_built()  # dW_0 = 2 [[1,0,0],[0,0,0]] (singular values 2, 0), dW_1 = 2 [[0,0,0],[0,3,4]] (10, 0)
+    full = AgentLinear(2, 2, n_agents=2, bias=False)
+    full.add_lora(8, full_rank=True)
+    with torch.no_grad():
+        full.lora_delta[0] = torch.tensor([[3.0, 0.0], [0.0, 1.0]])  # singular values 3, 1: 90% at rank 1
+        full.lora_delta[1] = torch.tensor([[1.0, 0.0], [0.0, -1.0]])  # 1, 1: rank 2
+    holder = nn.Module()
+    holder.low, holder.full, holder.plain = low, full, AgentLinear(2, 2, n_agents=2)
+    spectra = delta_spectra(holder)
+    assert list(spectra) == ["low", "full"]  # layers without adapters are left out
+    np.testing.assert_allclose(spectra["low"]["singular_values"], [[2.0, 0.0], [10.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(spectra["full"]["singular_values"], [[3.0, 1.0], [1.0, 1.0]], rtol=1e-12)
+    assert spectra["low"]["energy_rank"].tolist() == [1, 1] and spectra["low"]["rank"] == 1
+    assert spectra["full"]["energy_rank"].tolist() == [1, 2] and spectra["full"]["rank"] == 0
 
 
 def small_actor(discrete: bool = True, sharing: str = "ps") -> RecurrentActor:
@@ -190,3 +218,25 @@ def test_load_actor_round_trip(tmp_path):
     expected, _, _ = actor(obs, actor.initial_state(2), starts)
     got, _, _ = loaded(obs, loaded.initial_state(2), starts)
     torch.testing.assert_close(got, expected)
+
+
+def test_policy_analysis_prints_the_spectra_and_draws_them(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("matplotlib")
+    import importlib.util
+
+    from _scripts import ROOT, load_script, quick_args
+
+    mappo = load_script("mappo_lora")
+    run = mappo.main(quick_args(mappo, tmp_path, "3m", "lora", total_timesteps=400, rank=4, switch_step=200))
+    spec = importlib.util.spec_from_file_location("policy_analysis", ROOT / "benchmarks" / "policy_analysis.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    figure = tmp_path / "spectra.png"
+    monkeypatch.setattr("sys.argv", ["policy_analysis.py", "--checkpoint", str(run), "--episodes", "1",
+                                     "--max-steps", "5", "--spectra-figure", str(figure)])
+    capsys.readouterr()
+    script.main()
+    table = capsys.readouterr().out.split("## Spectra of the deltas")[1].split("##")[0]
+    rows = [line for line in table.splitlines() if line.startswith("| fc1 ") or line.startswith("| head ")]
+    assert len(rows) == 2 and all(" | 4 | " in row for row in rows)  # r = 4 on every adapted layer
+    assert figure.stat().st_size > 1000
