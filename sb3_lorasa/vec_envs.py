@@ -1,6 +1,6 @@
 """The envs the training scripts run on: one `envs.ArrayEnv` (`make_array_env`), `num_envs` of them
-vectorised (`make_vec_env`: the compiled combat twin, SB3's DummyVecEnv or a watched
-SubprocVecEnv), snapshots of a vec env for `--resume`, and what the networks need to know about an
+vectorised (`make_vec_env`: the compiled combat twin, the numpy MaMuJoCo twin, SB3's DummyVecEnv or a
+watched SubprocVecEnv), snapshots of a vec env for `--resume`, and what the networks need to know about an
 env (`EnvSpec`, `to_env_actions`).
 """
 
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,7 +43,7 @@ def env_options(env_id: str, max_allies: int | None, max_enemies: int | None) ->
     return options
 
 
-VEC_ENV_KINDS = ("auto", "numba", "dummy", "subproc")
+VEC_ENV_KINDS = ("auto", "numba", "numpy", "dummy", "subproc")
 
 
 def make_vec_env(
@@ -56,13 +57,16 @@ def make_vec_env(
     """`num_envs` copies of the env (env i seeded `seed + i` at the first reset), made with `options`.
 
     `kind`: "numba" is `envs.vec_combat.VecCombatEnv` (combat maps only: all copies stepped in one
-    compiled call, the same trajectories as "dummy"); "dummy" / "subproc" are SB3's DummyVecEnv /
-    SubprocVecEnv of `ArrayEnv`s; "auto" is "numba" for combat maps and "dummy" otherwise.
+    compiled call), "numpy" is `envs.vec_mamujoco.VecMaMuJoCoEnv` (MaMuJoCo scenarios only: all
+    copies' actions and observations in one numpy call each), both with the same trajectories as
+    "dummy"; "dummy" / "subproc" are SB3's DummyVecEnv / SubprocVecEnv of `ArrayEnv`s; "auto" is
+    "numba" for combat maps, "numpy" for MaMuJoCo scenarios and "dummy" otherwise.
     """
     if kind not in VEC_ENV_KINDS:
         raise ConfigError(f"unknown vec env kind {kind!r}; known: {', '.join(VEC_ENV_KINDS)}")
+    options = options or {}
     if kind in ("auto", "numba") and env_fns is None:
-        combat = _combat_env(env_id, options or {})
+        combat = _combat_env(env_id, options)
         if combat is not None:
             from envs.vec_combat import VecCombatEnv
 
@@ -71,7 +75,19 @@ def make_vec_env(
             return vec_env
         if kind == "numba":
             raise ConfigError(f"--vec-env numba needs a combat map, and {env_id!r} is not one: use auto or dummy")
-    fns = env_fns or [lambda: make_array_env(env_id, **(options or {})) for _ in range(num_envs)]
+    if kind in ("auto", "numpy") and env_fns is None:
+        mamujoco = _mamujoco_envs(env_id, num_envs, options)
+        if mamujoco is not None:
+            from envs.vec_mamujoco import VecMaMuJoCoEnv
+
+            vec_env = VecMaMuJoCoEnv(mamujoco, name=env_id)
+            vec_env.seed(seed)
+            return vec_env
+        if kind == "numpy":
+            raise ConfigError(
+                f"--vec-env numpy needs a MaMuJoCo scenario, and {env_id!r} is not one: use auto or dummy"
+            )
+    fns = env_fns or [lambda: make_array_env(env_id, **options) for _ in range(num_envs)]
     vec_env = WatchedSubprocVecEnv(fns) if kind == "subproc" else DummyVecEnv(fns)
     vec_env.seed(seed)
     return vec_env
@@ -131,6 +147,19 @@ def _combat_env(env_id: str, options: dict[str, Any]) -> Any | None:
     return env if plain else None
 
 
+def _mamujoco_envs(env_id: str, num_envs: int, options: dict[str, Any]) -> list[Any] | None:
+    """`num_envs` PettingZoo envs of `env_id`, built as `make_array_env` builds them, if they are plain
+    `MaMuJoCoEnv`s (a MaMuJoCo name not overridden by `envs.register`), else None (then one was built)."""
+    if not envs.is_mamujoco(env_id):
+        return None
+    from envs.mamujoco import MaMuJoCoEnv
+
+    first = make_array_env(env_id, **options).env
+    if type(first) is not MaMuJoCoEnv or any(callable(value) for value in vars(first).values()):
+        return None
+    return [first] + [make_array_env(env_id, **options).env for _ in range(num_envs - 1)]
+
+
 def env_snapshot(vec_env: VecEnv) -> Any | None:
     """What a checkpoint pickles to restore `vec_env` exactly (`--resume`), None where that is not
     possible (SubprocVecEnv: its envs live in other processes; envs that pickle as their constructor
@@ -139,7 +168,10 @@ def env_snapshot(vec_env: VecEnv) -> Any | None:
         return None if any(_pickles_afresh(env) for env in vec_env.envs) else vec_env.envs
     from envs.vec_combat import VecCombatEnv
 
-    return vec_env if isinstance(vec_env, VecCombatEnv) else None
+    if isinstance(vec_env, VecCombatEnv):
+        return vec_env
+    vec_mamujoco = sys.modules.get("envs.vec_mamujoco")  # (not imported: vec_env is not one of its envs)
+    return vec_env if vec_mamujoco and isinstance(vec_env, vec_mamujoco.VecMaMuJoCoEnv) else None
 
 
 def _pickles_afresh(env: Any) -> bool:
@@ -151,7 +183,7 @@ def _pickles_afresh(env: Any) -> bool:
 
 
 def restore_vec_env(snapshot: Any, seed: int) -> VecEnv:
-    """The vec env of an `env_snapshot` (a VecCombatEnv, or the envs of a DummyVecEnv)."""
+    """The vec env of an `env_snapshot` (a VecCombatEnv or VecMaMuJoCoEnv, or the envs of a DummyVecEnv)."""
     if isinstance(snapshot, VecEnv):
         return snapshot
     return make_vec_env("", len(snapshot), seed, "dummy", env_fns=[lambda e=e: e for e in snapshot])
