@@ -1,6 +1,6 @@
 """Steps/s of each MaMuJoCo scenario: raw single-agent env vs gymnasium-robotics vs ours, in one run.
 
-    python benchmarks/env_speed.py [--chunk 200] [--rounds 30] [--scenarios walker3x2 ...]
+    python benchmarks/env_speed.py [--chunk 200] [--rounds 30] [--num-envs 16] [--scenarios walker3x2 ...]
 
 Every env steps the same pre-drawn random actions (drawing them is not timed) from the same seed,
 so all follow the same trajectory; episode resets are timed. The envs take turns, `--chunk` steps
@@ -9,6 +9,11 @@ median over rounds of (env steps/s / raw steps/s in the same round). Turns of a 
 let load from other processes hit all envs alike, which makes the ratios stable on a shared machine.
 Then ours wrapped in `ArrayEnv` (the arrays the training scripts step), for scale, with and without
 its checks of the env's outputs; the last column is the speed with checks over the speed without.
+
+The second table takes the same turns with the two vec envs training can step, `--num-envs` envs
+each, made as the scripts make them (`make_vec_env`, env i seeded i, so both follow the same
+trajectories): SB3's DummyVecEnv of `ArrayEnv`s (`--vec-env dummy`) and `VecMaMuJoCoEnv`
+(`--vec-env numpy`, the default); their steps/s count env steps (num-envs per vector step).
 """
 
 from __future__ import annotations
@@ -22,29 +27,33 @@ from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMuj
 
 from envs import ArrayEnv
 from envs.mamujoco import mamujoco_env, parse_name, walker3x2_factorization
+from sb3_lorasa.vec_envs import make_vec_env
 
 SCENARIOS = ("halfcheetah2x3", "walker3x2", "ant4x2", "humanoid9|8")
 N_POOL = 1000  # pre-drawn actions, cycled
 
 
 class Runner:
-    """Steps one env through the action pool, resetting (timed) at episode ends."""
+    """Steps one env (or vec env) through the action pool, resetting (timed) at episode ends."""
 
-    def __init__(self, step: Callable[[int], bool], reset: Callable[[], None]):
+    def __init__(self, step: Callable[[int], bool], reset: Callable[[], None], env_steps_per_step: int = 1):
         self.step, self.reset, self.t = step, reset, 0
+        self.env_steps_per_step = env_steps_per_step
         reset()
 
     def steps_per_s(self, n_steps: int) -> float:
+        """Env steps per second over about `n_steps` env steps."""
         step, t0 = self.step, self.t
+        calls = max(n_steps // self.env_steps_per_step, 1)
         start = time.perf_counter()
-        for t in range(t0, t0 + n_steps):
+        for t in range(t0, t0 + calls):
             if step(t % N_POOL):
                 self.reset()
-        self.t = t0 + n_steps
-        return n_steps / (time.perf_counter() - start)
+        self.t = t0 + calls
+        return calls * self.env_steps_per_step / (time.perf_counter() - start)
 
 
-def runners(name: str) -> dict[str, Runner]:
+def runners(name: str, num_envs: int) -> dict[str, Runner]:
     scenario, conf = parse_name(name)
     factorization = walker3x2_factorization() if name == "walker3x2" else None
     gr = MultiAgentMujocoEnv(scenario, conf, agent_factorization=factorization)
@@ -84,18 +93,32 @@ def runners(name: str) -> dict[str, Runner]:
 
         return step
 
+    def vec_step(venv) -> Callable[[int], bool]:
+        # env i steps the pool from offset i * (N_POOL // num_envs); the vec env resets envs itself
+        offsets = np.arange(num_envs) * (N_POOL // num_envs)
+        vec_actions = array_actions[(np.arange(N_POOL)[:, None] + offsets) % N_POOL]
+
+        def step(t: int) -> bool:
+            venv.step(vec_actions[t])
+            return False
+
+        return step
+
+    dummy, vec = (make_vec_env(name, num_envs, 0, kind) for kind in ("dummy", "numpy"))
     return {
         "raw": Runner(raw_step, raw_reset),
         "gr": Runner(pz_step(gr), lambda: gr.reset(seed=0)),
         "ours": Runner(pz_step(ours), lambda: ours.reset(seed=0)),
         "array": Runner(array_step(array_env), lambda: array_env.reset(seed=0)),
         "unchecked": Runner(array_step(unchecked_env), lambda: unchecked_env.reset(seed=0)),
+        "dummy": Runner(vec_step(dummy), dummy.reset, num_envs),
+        "vec": Runner(vec_step(vec), vec.reset, num_envs),
     }
 
 
-def bench(name: str, chunk: int, rounds: int) -> tuple[dict[str, float], dict[str, float]]:
+def bench(name: str, chunk: int, rounds: int, num_envs: int) -> tuple[dict[str, float], dict[str, float]]:
     """(median steps/s, median per-round ratio to raw) per env kind."""
-    envs = runners(name)
+    envs = runners(name, num_envs)
     sps = {key: [] for key in envs}
     for _ in range(rounds):
         for key, runner in envs.items():
@@ -104,6 +127,7 @@ def bench(name: str, chunk: int, rounds: int) -> tuple[dict[str, float], dict[st
     medians = {k: float(np.median(v)) for k, v in sps.items()}
     ratios = {k: float(np.median(np.array(v) / raw)) for k, v in sps.items()}
     ratios["checks"] = float(np.median(np.array(sps["array"]) / np.array(sps["unchecked"])))
+    ratios["vec/dummy"] = float(np.median(np.array(sps["vec"]) / np.array(sps["dummy"])))
     return medians, ratios
 
 
@@ -111,15 +135,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--chunk", type=int, default=200, help="steps per turn")
     parser.add_argument("--rounds", type=int, default=30)
+    parser.add_argument("--num-envs", type=int, default=16, help="envs per vec env (second table)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     args = parser.parse_args()
     print("| scenario | raw env steps/s | gymnasium-robotics (x raw) | ours (x raw) | ours in ArrayEnv (x raw) | "
           "ArrayEnv, output checks off (x raw) | checks on / off |")
     print("|---|---:|---:|---:|---:|---:|---:|")
+    vec_rows = []
     for name in args.scenarios:
-        sps, ratio = bench(name, args.chunk, args.rounds)
+        sps, ratio = bench(name, args.chunk, args.rounds, args.num_envs)
         cells = [f"{sps[k]:,.0f} ({ratio[k]:.2f}x)" for k in ("gr", "ours", "array", "unchecked")]
         print(f"| {name} | {sps['raw']:,.0f} | " + " | ".join(cells) + f" | {ratio['checks']:.3f}x |", flush=True)
+        cells = [f"{sps[k]:,.0f} ({ratio[k]:.2f}x)" for k in ("dummy", "vec")]
+        vec_rows.append(f"| {name} | {sps['raw']:,.0f} | " + " | ".join(cells) + f" | {ratio['vec/dummy']:.2f}x |")
+    E = args.num_envs
+    print(f"\n| scenario | raw env steps/s | DummyVecEnv of {E} ArrayEnvs (x raw) | VecMaMuJoCoEnv, {E} envs (x raw) | "
+          "VecMaMuJoCoEnv / DummyVecEnv |")
+    print("|---|---:|---:|---:|---:|")
+    print("\n".join(vec_rows))
 
 
 if __name__ == "__main__":
