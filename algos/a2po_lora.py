@@ -237,8 +237,9 @@ class Args:
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
     """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
-    vec_env: Literal["auto", "numba", "dummy", "subproc"] = "auto"
-    """auto: numba (all envs in one compiled call) for combat maps, else dummy; or SB3's dummy / subproc"""
+    vec_env: Literal["auto", "numba", "numpy", "dummy", "subproc"] = "auto"
+    """auto: numba (all envs in one compiled call) for combat maps, numpy (all envs' actions and observations
+    in one numpy call each) for MaMuJoCo, else dummy; or SB3's dummy / subproc"""
     device: Literal["cpu", "cuda"] = "cpu"
     """torch device"""
     torch_deterministic: bool = True
