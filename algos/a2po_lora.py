@@ -130,6 +130,7 @@ DEFAULT_ENV = "walker3x2"
 
 @dataclass
 class Args:
+    # ---- Env and budget ------------------------------------------------------------------------------
     env: str | None = None
     """env name (default walker3x2; with --eval-only, the checkpoint's): a MaMuJoCo scenario (halfcheetah2x3,
     ant4x2, walker3x2, humanoid9|8), a combat map (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2),
@@ -140,6 +141,7 @@ class Args:
     """env steps of the whole run, both phases (default: 1e6 MaMuJoCo, 5e5 combat)"""
     num_envs: int = 8
     """parallel environments"""
+    # ---- PPO, and A2PO's order and clips [5] [6] [8] [13]-[16] ---------------------------------------
     num_steps: int | None = None
     """steps per env per rollout, a multiple of --chunk-len (default: 250 MaMuJoCo, 100 combat)"""
     learning_rate: float | None = None
@@ -170,17 +172,20 @@ class Args:
     """Huber loss delta of the value loss"""
     max_grad_norm: float = 10.0
     """gradient-norm clip, applied to actor and critic separately"""
+    # ---- Recurrence and networks [1] [3] [7] ---------------------------------------------------------
     chunk_len: int = 10
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
     squash_actions: bool = True
     """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
+    # ---- Sharing / SePS [1] [12] ---------------------------------------------------------------------
     sharing: Literal["ps", "nps", "mtl", "seps"] = "ps"
     """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head;
     seps: one network per cluster of agents [12]"""
     seps_k: int | None = None
     """number of SePS clusters (default: chosen by silhouette score)"""
+    # ---- LoRASA phase 2 [9] --------------------------------------------------------------------------
     rank: int = 0
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
@@ -201,6 +206,7 @@ class Args:
     its recent slope is <= half its steepest, between 10% and 70% of the budget (sb3_lorasa/switch.py)"""
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
+    # ---- Transfer: a pretrained backbone, on its map or another one [1] ------------------------------
     pretrained: str | None = None
     """start from this PS run or checkpoint, loaded as weights only (a checkpoint from anyone is safe):
     with --rank > 0 phase 2 starts at once (the paper's two-step recipe); with --rank 0 phase 1 starts
@@ -208,6 +214,7 @@ class Args:
     another combat map with the same observation, state and action sizes and agent id width (see
     --max-allies, --max-enemies, --agent-id-width; --sharing ps only): every agent there starts from
     the shared policy (with --rank > 0, with a fresh adapter of its own)"""
+    # transfer against fresh, measured across maps (MAPPO): docs/transfer.md
     pretrained_critic: Literal["transfer", "fresh"] = "transfer"
     """with --pretrained: transfer loads its critic, the critic's optimiser and the value normaliser;
     fresh starts them anew"""
@@ -220,6 +227,7 @@ class Args:
     """width of the one-hot agent id of actor and critic (default: the number of agents); a larger width
     pads it with zeros, so the networks fit maps with up to that many agents; 0: no id (agents are then
     told apart by their own features, such as the unit type)"""
+    # ---- Eval, checkpoints, resume [10] [11] ---------------------------------------------------------
     eval_interval: int = 50_000
     """evaluate every this many env steps (0: only at the end)"""
     eval_episodes: int = 10
@@ -237,6 +245,7 @@ class Args:
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
     """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
+    # ---- Runtime -------------------------------------------------------------------------------------
     vec_env: Literal["auto", "numba", "numpy", "dummy", "subproc"] = "auto"
     """auto: numba (all envs in one compiled call) for combat maps, numpy (all envs' actions and observations
     in one numpy call each) for MaMuJoCo, else dummy; or SB3's dummy / subproc"""

@@ -48,7 +48,7 @@ Implementation details (the numbers mark the code below):
      the PS learning rate, and on MaMuJoCo the narrow layers (the std parameter, the mean head)
      train a full-rank zero-initialised delta with scaling 1 (`--lora-full-rank narrow`); the
      loralib choice (A random, B = 0, rank-r products everywhere) let the std adapter collapse the
-     entropy (measured in MAMUJOCO_DEFAULTS and COMBAT_DEFAULTS, docs/phase2.md).
+     entropy (measured in docs/phase2.md).
      The logs show each agent's entropy and std and each layer's adapter norm.
 [10] Evaluation merges the adapters into per-agent weights (paper Algorithm 3) and acts greedily.
 [11] Checkpoints are folders written atomically; `--resume` restores models, optimisers, value
@@ -69,8 +69,8 @@ configs), on purpose or untested; none of these was changed without a measuremen
    (`--ratio per-dim`, in both phases; measured in phase 2 only, docs/phase2.md).
  - Rollout: 8 envs x 250 steps = 2000 env steps per update (theirs 16 x 250; Ant 25 x 160), the
    paper's 5 epochs (Ant 8, from the paper's appendix; their configs use 5 / 3 / 3 epochs on
-   HalfCheetah / Walker / Ant), and 4 minibatches per epoch where they use 1 (measured: see
-   MAMUJOCO_DEFAULTS). That is far more updates per env step than theirs, which a 1M-step budget
+   HalfCheetah / Walker / Ant), and 4 minibatches per epoch where they use 1 (measured:
+   docs/results.md). That is far more updates per env step than theirs, which a 1M-step budget
    needs: they train for 12M.
  - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer); an
    MLP critic (theirs recurrent, like the actor).
@@ -139,6 +139,7 @@ DEFAULT_ENV = "walker3x2"
 
 @dataclass
 class Args:
+    # ---- Env and budget ------------------------------------------------------------------------------
     env: str | None = None
     """env name (default walker3x2; with --eval-only, the checkpoint's): a MaMuJoCo scenario (halfcheetah2x3,
     ant4x2, walker3x2, humanoid9|8), a combat map (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2),
@@ -149,6 +150,7 @@ class Args:
     """env steps of the whole run, both phases (default: 1e6 MaMuJoCo, 5e5 combat)"""
     num_envs: int = 8
     """parallel environments"""
+    # ---- PPO [5] [6] [8] -----------------------------------------------------------------------------
     num_steps: int | None = None
     """steps per env per rollout, a multiple of --chunk-len (default: 250 MaMuJoCo, 100 combat)"""
     learning_rate: float | None = None
@@ -174,17 +176,20 @@ class Args:
     """Huber loss delta of the value loss"""
     max_grad_norm: float = 10.0
     """gradient-norm clip, applied to actor and critic separately"""
+    # ---- Recurrence and networks [1] [3] [7] ---------------------------------------------------------
     chunk_len: int = 10
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
     squash_actions: bool = True
     """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
+    # ---- Sharing / SePS [1] [12] ---------------------------------------------------------------------
     sharing: Literal["ps", "nps", "mtl", "seps"] = "ps"
     """ps: one network for all agents (+ agent id); nps: one per agent; mtl: shared trunk, per-agent head;
     seps: one network per cluster of agents [12]"""
     seps_k: int | None = None
     """number of SePS clusters (default: chosen by silhouette score)"""
+    # ---- LoRASA phase 2 [9] --------------------------------------------------------------------------
     rank: int = 0
     """LoRA rank of the per-agent adapters (0: no adapters, plain --sharing)"""
     lora_alpha: float | None = None
@@ -206,6 +211,7 @@ class Args:
     its recent slope is <= half its steepest, between 10% and 70% of the budget (sb3_lorasa/switch.py)"""
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
+    # ---- Transfer: a pretrained backbone, on its map or another one [1] ------------------------------
     pretrained: str | None = None
     """start from this PS run or checkpoint, loaded as weights only (a checkpoint from anyone is safe):
     with --rank > 0 phase 2 starts at once (the paper's two-step recipe); with --rank 0 phase 1 starts
@@ -213,9 +219,7 @@ class Args:
     another combat map with the same observation, state and action sizes and agent id width (see
     --max-allies, --max-enemies, --agent-id-width; --sharing ps only): every agent there starts from
     the shared policy (with --rank > 0, with a fresh adapter of its own)"""
-    # Measured across maps (benchmarks/transfer.py, 3 seeds, PS+LoRA score): fresh beats transfer on
-    # 3m -> 8m on every seed (0.48 / 0.59 / 0.30 against 0.36 / 0.48 / 0.19) and loses on 2s3z -> 3s5z
-    # (0.70 / 0.70 / 0.15 against 0.60 / 0.72 / 0.75); neither wins on both, so transfer stays.
+    # transfer against fresh, measured across maps (MAPPO): docs/transfer.md
     pretrained_critic: Literal["transfer", "fresh"] = "transfer"
     """with --pretrained: transfer loads its critic, the critic's optimiser and the value normaliser;
     fresh starts them anew"""
@@ -228,6 +232,7 @@ class Args:
     """width of the one-hot agent id of actor and critic (default: the number of agents); a larger width
     pads it with zeros, so the networks fit maps with up to that many agents; 0: no id (agents are then
     told apart by their own features, such as the unit type)"""
+    # ---- Eval, checkpoints, resume [10] [11] ---------------------------------------------------------
     eval_interval: int = 50_000
     """evaluate every this many env steps (0: only at the end)"""
     eval_episodes: int = 10
@@ -245,6 +250,7 @@ class Args:
     """run dir or checkpoint folder for --eval-only (loaded as weights only, safe from anyone)"""
     capture_gif: bool = False
     """with --eval-only: write a GIF of the first episode (MuJoCo needs MUJOCO_GL=egl or osmesa)"""
+    # ---- Runtime -------------------------------------------------------------------------------------
     vec_env: Literal["auto", "numba", "numpy", "dummy", "subproc"] = "auto"
     """auto: numba (all envs in one compiled call) for combat maps, numpy (all envs' actions and observations
     in one numpy call each) for MaMuJoCo, else dummy; or SB3's dummy / subproc"""
@@ -268,19 +274,7 @@ class Args:
     """run folder name (default: <env>__<algo>__<method>__<seed>__<time>)"""
 
 
-# MaMuJoCo: 4 minibatches, not the paper's 1. With our 2000-step rollouts (the paper's are 16-32x
-# larger), 1 minibatch gives 5 Adam steps per update, and PPO's KL per update stays near 0.005.
-# Measured side by side at the default 1M steps (MAPPO PS, greedy eval, seeds 1 / 2): halfcheetah2x3
-# 4371 / 4669 with 4 minibatches, 1585 / 1358 with 1; walker3x2 1096 / 957 vs 449 / 492 (KL per
-# update 0.010 vs 0.005; 1.2x the time per env step). Ant and Humanoid were not compared.
-# Phase 2 on MaMuJoCo: the authors' init and full-rank deltas on the narrow layers (the std and the
-# mean head), measured side by side at the default 1M steps from shared PS checkpoints at 300k
-# (`python benchmarks/reproduce.py --grid phase2`, docs/phase2.md; score = mean of the last 4 evals).
-# Before (peft, none) the entropy fell from 0.9 to -2.7 .. -4.4 on halfcheetah2x3 (PS continued:
-# 0.08 .. 0.42); with them it stays at PS's level (0.23 .. 0.45). Scores:
-# walker3x2 (seeds 1 / 2) PS continued 1685 / 741, before 836 / 724, now 1849 / 1325: twice the old
-# phase 2, and above PS; halfcheetah2x3 (seeds 1 / 2 / 3) PS continued 4130 / 3364 / 3877, before
-# 4007 / 2777 / 3828, now 3911 / 2499 / 3665: 2-10% below the old phase 2 on every seed.
+# MaMuJoCo: 4 minibatches (measured side by side: docs/results.md) and the authors' phase 2 (docs/phase2.md).
 MAMUJOCO_DEFAULTS = dict(
     total_timesteps=1_000_000,
     num_steps=250,
@@ -292,23 +286,8 @@ MAMUJOCO_DEFAULTS = dict(
     lora_init="authors",
     lora_full_rank="narrow",
 )
-# Combat maps: 1 minibatch, measured side by side at the default 500k steps (MAPPO PS, greedy eval
-# over 32 episodes, seeds 1 / 2, final win rate and mean over the 10 evals): 3m 1.00 / 0.88 and
-# 0.94 / 0.81 with 1 minibatch, 1.00 / 0.84 and 0.93 / 0.75 with 4; 2s3z 1.00 / 1.00 and 0.88 /
-# 0.77 with 1, 1.00 / 1.00 and 0.90 / 0.85 with 4. Learning is the same within the noise, and 4
-# minibatches take about 1.6x the time per env step on 3m. On the old start layout (columns 1.5
-# apart) 4 minibatches had mattered: 3m reached 0.97 at 100k with 4 and stayed at 0.5-0.7 through
-# 1.1M steps with 1. More envs: 32 envs with 4 minibatches (3200 env steps per update, as in MAPPO's
-# SMAC setting, and the same 800 samples per Adam step) train 3m 1.5x faster (6166 / 6047 against
-# 3547 / 4414 SPS, 2 alternating rounds at load 3) and end 3m at 1.00 / 1.00, but learn 2s3z later
-# per env step: 0.25 / 0.66 at 200k and 1.0 from 350-400k, against 1.00 / 0.91 and 1.0 from 200-250k
-# with 8 envs (32 envs with 1 minibatch: 3m 0.50 / 0.97 at 500k). So --num-envs stays 8.
-# Phase 2 on combat maps: the authors' init and the PS learning rate (5e-4; no layer is narrow at
-# rank 8 there, 9+ actions), measured side by side on 3s5z from shared PS checkpoints at 90k, to the
-# main grid's 300k (`python benchmarks/reproduce.py --grid phase2-combat`, seeds 1 / 2 / 3, win rate,
-# mean of the last 4 evals of 32 episodes): PS continued 0.93 / 0.36 / 0.02, before (peft, 3e-4)
-# 0.59 / 0.01 / 0.09 (IQM 0.23), now 0.52 / 0.47 / 0.11 (IQM 0.36); the init or the learning rate
-# alone did no better than before. Not measured at the default 500k.
+# Combat maps: 1 minibatch and 8 envs (measured side by side: docs/results.md, docs/history.md) and the
+# authors' init with the PS learning rate in phase 2 (docs/phase2.md).
 COMBAT_DEFAULTS = dict(
     total_timesteps=500_000,
     num_steps=100,

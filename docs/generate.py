@@ -5,11 +5,11 @@
 
 docs/flags.md is the flag reference of both training scripts. Each script file is imported as a
 module; a flag's type and default come from its `Args` dataclass, its help from the string literal
-right under the field (read from the source with `ast`, where tyro reads it too), and the per-env
-default tables from the module's dicts. docs/generated/<algo>_details.md turn each script's module
-docstring into markdown, for the algorithm pages to include with
-`--8<-- "docs/generated/mappo_details.md"`. The output holds no dates and no absolute paths, so
-`--check` gives the same answer on every machine.
+right under the field (read from the source with `ast`, where tyro reads it too), its section from
+the `# ---- Title ----` comment above the first field of each, and the per-env default tables from
+the module's dicts. docs/generated/<algo>_details.md turn each script's module docstring into
+markdown, for the algorithm pages to include with `--8<-- "docs/generated/mappo_details.md"`.
+The output holds no dates and no absolute paths, so `--check` gives the same answer on every machine.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ FAMILIES = {"MAMUJOCO_DEFAULTS": "MaMuJoCo", "COMBAT_DEFAULTS": "combat maps"}
 GENERATED_DIR = "docs/generated"
 COMMAND = "python docs/generate.py"
 ITEM = re.compile(r"^\s*(\[\d+\]|-)\s+(.*)$")  # a docstring list item: " [3] text" or " - text"
+SECTION = re.compile(r"#\s*-{2,}\s*(.*?)\s*-*")  # a comment "# ---- PPO [8] ----" in `Args`: a section of flags
 
 
 def load_script(rel: str) -> types.ModuleType:
@@ -45,16 +46,29 @@ def load_script(rel: str) -> types.ModuleType:
     return sys.modules[name]
 
 
+def args_class(rel: str) -> ast.ClassDef:
+    return next(n for n in ast.parse((ROOT / rel).read_text()).body if isinstance(n, ast.ClassDef) and n.name == "Args")
+
+
 def field_help(rel: str) -> dict[str, str]:
     """Each `Args` field's help: the string literal right under it, its lines joined."""
-    tree = ast.parse((ROOT / rel).read_text())
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    cls = args_class(rel)
     helps = {}
     for node, after in zip(cls.body, cls.body[1:], strict=False):
         if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
                 and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
             helps[node.target.id] = " ".join(inspect.cleandoc(after.value.value).split())
     return helps
+
+
+def field_sections(rel: str) -> dict[str, str]:
+    """The `Args` fields that open a section (a `# ---- Title ----` comment on the line above) -> title."""
+    source = (ROOT / rel).read_text().splitlines()
+    sections = {}
+    for node in args_class(rel).body:
+        if isinstance(node, ast.AnnAssign) and (match := SECTION.fullmatch(source[node.lineno - 2].strip())):
+            sections[node.target.id] = match[1]
+    return sections
 
 
 def flag(name: str) -> str:
@@ -100,10 +114,12 @@ def row(*cells: str) -> str:
 
 
 def flag_table(module: types.ModuleType, rel: str, per_env: set[str]) -> list[str]:
-    helps, hints = field_help(rel), typing.get_type_hints(module.Args)
+    helps, sections, hints = field_help(rel), field_sections(rel), typing.get_type_hints(module.Args)
     lines = [row("flag", "type", "default", "help"), row("---", "---", "---", "---")]
     for field in dataclasses.fields(module.Args):
         name, tp = field.name, hints[field.name]
+        if name in sections:
+            lines.append(row(f"**{md(sections[name], table=True)}**", "", "", ""))
         names = f"`{flag(name)}`" + (f" / `--no-{flag(name)[2:]}`" if tp is bool else "")
         default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
         shown = code(default) + (" (per env)" if default is None and name in per_env else "")
