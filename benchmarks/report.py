@@ -428,9 +428,13 @@ def plot_scores(agg: dict, path: Path) -> Path:
 def plot_params(path: Path) -> Path:
     """Trainable actor parameters against the number of agents, rank 8 (a SMAC-sized agent, as in
     benchmarks/train_speed.py), from sb3_lorasa.analysis.actor_sizes."""
+    import torch
+
     from sb3_lorasa.analysis import actor_sizes
     from sb3_lorasa.vec_envs import EnvSpec
 
+    # the actors' orthogonal inits: 5.8 s on one thread, 89 s on two beside a busy worker (load 4)
+    torch.set_num_threads(1)
     plt = _pyplot()
     counts = [2, 4, 8, 16, 32]
     sizes = [actor_sizes(EnvSpec(n, 64, 128, True, 16), 8, [i % 2 for i in range(n)]) for n in counts]
