@@ -86,10 +86,8 @@ configs), on purpose or untested; none of these was changed without a measuremen
 
 from __future__ import annotations
 
-import random
 import sys
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -100,38 +98,37 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import tyro
-from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
-from stable_baselines3.common.utils import explained_variance
 from tqdm import tqdm
 
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
-from sb3_lorasa.checkpoints import (
-    check_compatible,
-    load_backbone,
-    load_checkpoint,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-    writing,
-)
+from sb3_lorasa.checkpoints import load_checkpoint, writing
 from sb3_lorasa.cli import GracefulInterrupt, run_cli
 from sb3_lorasa.distributions import action_distribution, action_log_probs, flat_actions, sample_actions
 from sb3_lorasa.errors import ConfigError
-from sb3_lorasa.evaluation import evaluate, write_gif
-from sb3_lorasa.lora import add_lora, count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
-from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
-from sb3_lorasa.provenance import run_metadata, warn_version_changes, write_metadata
-from sb3_lorasa.switch import switch_due, switch_metric
-from sb3_lorasa.transfer import check_fits, check_id_width, eval_args, load_pretrained, with_own_agent_buffers
-from sb3_lorasa.vec_envs import (
-    EnvSpec,
-    env_options,
-    env_snapshot,
-    make_array_env,
-    make_vec_env,
-    restore_vec_env,
-    to_env_actions,
+from sb3_lorasa.evaluation import evaluate
+from sb3_lorasa.lora import add_lora, lora_parameters
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, ValueNormalizer, full_rank_layers
+from sb3_lorasa.provenance import run_metadata, warn_version_changes
+from sb3_lorasa.run import (
+    architecture,
+    close_run,
+    eval_only,
+    find_clusters,
+    make_actor,
+    open_env,
+    open_run,
+    record_iteration,
+    restore_training_state,
+    resumed_flags,
+    save_training_state,
+    seed_everything,
+    show_progress,
+    start_envs,
+    start_progress,
 )
+from sb3_lorasa.switch import switch_due, switch_metric
+from sb3_lorasa.transfer import check_id_width, load_pretrained
+from sb3_lorasa.vec_envs import to_env_actions
 
 ALGO = "mappo"
 DEFAULT_ENV = "walker3x2"
@@ -386,54 +383,38 @@ def resolve_args(args: Args, discrete: bool) -> Args:
     return args
 
 
-def method_name(args: Args) -> str:
-    return args.sharing + (f"+lora{args.rank}" if args.rank else "")
-
-
-def make_actor(spec: EnvSpec, args: Args, device: torch.device, clusters: list[int] | None = None) -> RecurrentActor:
-    return RecurrentActor(
-        spec.obs_dim,
-        spec.n_agents,
-        spec.action_dim,
-        spec.discrete,
-        args.hidden_size,
-        args.sharing,
-        clusters,
-        args.squash_actions,
-        args.agent_id_width,
-    ).to(device).compile_update(args.compile)
-
-
-def architecture(spec: EnvSpec, args: Args, clusters: list[int] | None) -> dict:
-    """What a checkpoint must share with this run to be loaded into it."""
-    return {
-        "env": args.env,
-        **spec.meta(),
-        "hidden_size": args.hidden_size,
-        "sharing": args.sharing,
-        "clusters": clusters,
-        "squash_actions": args.squash_actions,
-        "agent_id_width": spec.n_agents if args.agent_id_width is None else args.agent_id_width,
-    }
-
-
-def find_clusters(args: Args, checkpoint: dict | None) -> list[int] | None:
-    """[12] SePS groups: those of the checkpoint this run continues, else clustered afresh."""
-    if args.sharing != "seps":
-        return None
-    arch = checkpoint["arch"] if checkpoint is not None else {}
-    if arch.get("clusters") is not None and arch["env"] == args.env:  # another map's clusters do not fit
-        return arch["clusters"]
-    from sb3_lorasa.seps import seps_clusters  # imports scikit-learn (seconds), so only for SePS runs
-
-    try:
-        return seps_clusters(args.env, seed=args.seed, k=args.seps_k)
-    except ValueError as err:
-        raise ConfigError(f"--sharing seps: {err}") from None
-
-
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+# ---- Losses [8], per sample; the update masks them to alive agents [6] ---------------------------
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's min(r A, clip(r, 1 - clip, 1 + clip) A), one ratio per agent over its joint action."""
+    return torch.min(ratio * advantages, ratio.clamp(1 - clip, 1 + clip) * advantages)
+
+
+def per_dim_surrogate(dims_ratio: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+    """`--ratio per-dim` (the authors' MuJoCo MAPPO): one clipped term per action dim `(..., A)`, summed."""
+    return clipped_surrogate(dims_ratio, advantages.unsqueeze(-1), clip).sum(-1)
+
+
+def clipped_value_loss(
+    values: torch.Tensor, old_values: torch.Tensor, target: torch.Tensor, clip: float, huber_delta: float
+) -> torch.Tensor:
+    """max(huber(R - v), huber(R - v_clipped)), v_clipped = v_old + clip(v - v_old, -clip, clip), on
+    normalised values and returns [2]."""
+    clipped = old_values + (values - old_values).clamp(-clip, clip)
+    return torch.max(
+        F.huber_loss(values, target, reduction="none", delta=huber_delta),
+        F.huber_loss(clipped, target, reduction="none", delta=huber_delta),
+    )
+
+
+def gradient_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, max_grad_norm: float) -> None:
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+    optimizer.step()
 
 
 class NonFiniteLoss(RuntimeError):
@@ -442,46 +423,21 @@ class NonFiniteLoss(RuntimeError):
 
 def main(args: Args) -> Path:
     if args.eval_only:
-        return eval_only(args)
-    resumed = None
-    if args.resume:
-        resumed = load_checkpoint(args.resume, env_state=True)  # [11] the only reader of the pickled envs
-        # runs saved before the phase-2 options existed ran the loralib init and rank-r products
-        saved = Args(**{"lora_init": "peft", "lora_full_rank": "none", **resumed[0]["args"]})
-        args = replace(
-            saved,
-            resume=args.resume,
-            progress_bar=args.progress_bar,
-            total_timesteps=args.total_timesteps or saved.total_timesteps,
-        )
-
+        return eval_only(args, Args)  # [10]
+    # [11] runs saved before the phase-2 options existed ran the loralib init and rank-r products
+    args, resumed = resumed_flags(args, Args, older_defaults={"lora_init": "peft", "lora_full_rank": "none"})
     if args.env is None:
         args = replace(args, env=DEFAULT_ENV)
-
-    # ---- Environments ------------------------------------------------------------------------
-    options = env_options(args.env, args.max_allies, args.max_enemies)
-    try:
-        probe_env = make_array_env(args.env, **options)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    spec = EnvSpec.of(probe_env)
+    eval_env, spec, options = open_env(args.env, args.max_allies, args.max_enemies)
     args = resolve_args(args, spec.discrete)
     check_id_width(args.agent_id_width, spec.n_agents)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.distributions.Distribution.set_default_validate_args(False)  # argument checks on every step are costly
-    device = torch.device(args.device)
+    device = seed_everything(args)
     metadata = run_metadata(asdict(args), device)  # [11] provenance
     E, N, T = args.num_envs, spec.n_agents, args.num_steps
 
     # ---- Actor [1], critic and value normaliser [2] ---------------------------------------------
     pretrained = load_checkpoint(args.pretrained)[0] if args.pretrained and not resumed else None
-    clusters = find_clusters(args, resumed[0] if resumed else pretrained)
-    if clusters is not None:
-        print(f"SePS clusters (group of each agent): {clusters}", file=sys.stderr)
+    clusters = find_clusters(args, resumed.backbone if resumed else pretrained)  # [12]
     actor = make_actor(spec, args, device, clusters)
     critic = Critic(spec.state_dim, N, args.hidden_size, args.agent_id_width).to(device)
     value_norm = ValueNormalizer()
@@ -489,6 +445,7 @@ def main(args: Args) -> Path:
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
     phase, global_step, iteration = 1, 0, 0
     evals: list[tuple[int, float]] = []  # phase-1 (step, metric), for --switch-step auto
+    arch = architecture(spec, args, clusters)  # what a checkpoint loaded into this run must match
 
     def start_lora_phase(probe_obs: torch.Tensor, probe_hidden: torch.Tensor) -> float:
         """[9] Freeze the backbone, add per-agent adapters, optimise only them. Returns the max
@@ -506,64 +463,26 @@ def main(args: Args) -> Path:
 
     if pretrained is not None:  # [9] phase 2 from it (--rank > 0), or all of it fine-tuned (--rank 0)
         what = f"--pretrained {args.pretrained}"
-        load_pretrained(
-            pretrained, architecture(spec, args, clusters), what, actor, critic, value_norm, critic_optimizer,
-            args.pretrained_critic,
-        )
+        load_pretrained(pretrained, arch, what, actor, critic, value_norm, critic_optimizer, args.pretrained_critic)
         warn_version_changes(pretrained.get("metadata"), metadata, what)
 
-    # ---- Run folder, logger ----------------------------------------------------------------------
+    # ---- Run folder, logger and envs, restored exactly on --resume [11] -----------------------------
     if resumed:
-        run_dir = Path(args.resume)
-        backbone, adapters, env_state = resumed
-        check_compatible(backbone["arch"], architecture(spec, args, clusters), f"--resume {args.resume}")
-        warn_version_changes(backbone.get("metadata"), metadata, f"--resume {args.resume}")
-        if adapters:
-            load_lora_state_dict(actor, adapters)  # adds the adapters and freezes the backbone
-            actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
-        load_backbone(actor, backbone["actor"], f"--resume {args.resume}")
-        critic.load_state_dict(backbone["critic"])
-        value_norm.load_state_dict(backbone["value_norm"])
-        actor_optimizer.load_state_dict(backbone["actor_optimizer"])
-        critic_optimizer.load_state_dict(backbone["critic_optimizer"])
-        phase, global_step, iteration = backbone["phase"], backbone["global_step"], backbone["iteration"]
-        evals = [tuple(e) for e in backbone.get("evals", [])]
-        set_rng_state(backbone["rng"])
-    else:
-        run_name = args.run_name or f"{args.env}__{ALGO}__{method_name(args)}__{args.seed}__{int(time.time())}"
-        run_dir = Path(args.runs_dir) / run_name
-        if (run_dir / "checkpoints").exists():
-            raise ConfigError(f"run folder {str(run_dir)!r} already has checkpoints: use --resume {run_dir}")
-        with writing("the run folder", run_dir.parent):
-            run_dir.mkdir(parents=True, exist_ok=True)
-        env_state = None
-    write_metadata(run_dir, metadata, global_step if resumed else None)
-    # A resumed run writes a new CSV file: SB3's CSV writer truncates the file it opens.
-    csv_name = f"progress_resumed_at_{global_step}.csv" if resumed else "progress.csv"
-    with writing("the run's logs", run_dir):
-        formats = [CSVOutputFormat(str(run_dir / csv_name)), TensorBoardOutputFormat(str(run_dir))]
-    if not args.progress_bar:
-        formats.append(HumanOutputFormat(sys.stdout))
-    logger = Logger(str(run_dir), formats)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights & Biases: pip install wandb") from None
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=asdict(args), sync_tensorboard=True)
+        actor_optimizer, phase, global_step, iteration, evals = restore_training_state(
+            resumed, args, arch, metadata, actor, critic, value_norm, actor_optimizer, critic_optimizer
+        )
+    run_dir, logger = open_run(args, ALGO, metadata, resumed_at=global_step if resumed else None)
+    vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins = start_envs(
+        args, options, resumed.env_state if resumed else None, actor, device, iteration
+    )
 
-    # ---- Vectorised envs (restored exactly on resume) ---------------------------------------------
-    if env_state is not None:  # saved for every vec env but subproc, unless the envs pickle afresh
-        vec_env = restore_vec_env(env_state["envs"], args.seed)
-        next_obs, next_starts = env_state["next_obs"], env_state["next_starts"]
-        hidden = torch.as_tensor(env_state["hidden"], device=device)
-        recent_returns, recent_wins = env_state["recent_returns"], env_state["recent_wins"]
-    else:
-        vec_env = make_vec_env(args.env, E, args.seed + 1000 * iteration, args.vec_env, options=options)
-        next_obs, next_starts = vec_env.reset(), np.ones(E, np.float32)
-        hidden = actor.initial_state(E, device)
-        recent_returns, recent_wins = deque(maxlen=20), deque(maxlen=20)
-    eval_env = probe_env
+    def save(step: int) -> Path:
+        envs_now = (vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins)
+        return save_training_state(
+            run_dir, step, algo=ALGO, args=args, metadata=metadata, arch=arch, actor=actor, critic=critic,
+            value_norm=value_norm, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer,
+            phase=phase, iteration=iteration, evals=evals, envs_now=envs_now,
+        )
 
     if args.pretrained and phase == 1 and args.rank > 0:
         diff = start_lora_phase(torch.as_tensor(next_obs["obs"], device=device), hidden)
@@ -572,52 +491,8 @@ def main(args: Args) -> Path:
     buffer = MultiAgentRolloutBuffer(
         T, E, N, spec.obs_dim, spec.state_dim, spec.agent_action_space(), args.hidden_size, args.gamma, args.gae_lambda
     )
-
-    def save(final_step: int) -> Path:
-        backbone = {
-            "algo": ALGO,
-            "args": asdict(args),
-            "metadata": metadata,
-            "arch": architecture(spec, args, clusters),
-            "actor": {k: v for k, v in actor.state_dict().items() if ".lora_" not in k},
-            "critic": critic.state_dict(),
-            "value_norm": value_norm.state_dict(),
-            "actor_optimizer": actor_optimizer.state_dict(),
-            "critic_optimizer": critic_optimizer.state_dict(),
-            "phase": phase,
-            "global_step": final_step,
-            "iteration": iteration,
-            "evals": evals,
-            "rng": rng_state(),
-            "lora": {
-                "rank": args.rank,
-                "alpha": args.lora_alpha,
-                "layers": list(args.lora_layers),
-                "init": args.lora_init,
-                "full_rank": args.lora_full_rank,
-            },
-        }
-        envs_now = None
-        if (snapshot := env_snapshot(vec_env)) is not None:
-            envs_now = {
-                "envs": snapshot,
-                "next_obs": next_obs,
-                "next_starts": next_starts,
-                "hidden": hidden.cpu().numpy(),
-                "recent_returns": recent_returns,
-                "recent_wins": recent_wins,
-            }
-        return save_checkpoint(run_dir, final_step, backbone, lora_state_dict(actor) if phase == 2 else None, envs_now)
-
-    progress = tqdm(
-        total=args.total_timesteps, initial=global_step, unit="step", disable=not args.progress_bar, dynamic_ncols=True
-    )
+    progress = start_progress(args, global_step, run_dir, N)
     next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
-    print(
-        f"run: {run_dir}  env: {args.env} ({N} agents)  method: {method_name(args)}  "
-        f"switch at: {args.switch_step if args.rank else '-'}",
-        file=sys.stderr,
-    )
 
     with GracefulInterrupt(run_dir, f"algos/{ALGO}_lora.py") as interrupt:  # an error ends with a resume hint
         while global_step < args.total_timesteps and not interrupt.requested:
@@ -662,25 +537,20 @@ def main(args: Args) -> Path:
                         if "battle_won" in info:
                             finished_wins.append(float(info["battle_won"]))
                 buffer.add_step(
-                    next_obs["obs"],
-                    actions.cpu().numpy(),
-                    rewards,
-                    next_starts,
-                    values,
-                    values_norm,
-                    log_probs,
-                    next_obs["state"],
-                    next_obs["alive"],
-                    masks,
-                    hidden,
-                    log_probs_dims,
+                    obs=next_obs["obs"], actions=actions.cpu().numpy(), rewards=rewards, episode_starts=next_starts,
+                    values=values, values_norm=values_norm, log_probs=log_probs, log_probs_dims=log_probs_dims,
+                    states=next_obs["state"], alive=next_obs["alive"], action_masks=masks, hidden=hidden,
                 )
                 next_obs, next_starts, hidden = step_obs, dones.astype(np.float32), new_hidden
                 global_step += E
             recent_returns.extend(finished_returns)
             recent_wins.extend(finished_wins)
 
-            with torch.no_grad():  # [5] GAE by SB3, on denormalised values
+            # ---- GAE [5] --------------------------------------------------------------------------------
+            # SB3's, on denormalised values: A_t = delta_t + gamma lambda (1 - s_t+1) A_t+1, delta_t = r_t +
+            # gamma (1 - s_t+1) V_t+1 - V_t, with s_t+1 SB3's episode start of step t+1 (after the last step:
+            # the `dones` given here, next_starts), so no return crosses an episode's end.
+            with torch.no_grad():
                 last_values = value_norm.denormalize(critic(torch.as_tensor(next_obs["state"], device=device)))
             buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
             rollout_s = time.perf_counter() - iteration_start
@@ -704,33 +574,19 @@ def main(args: Args) -> Path:
                     entropy = dist.entropy().reshape(mb.alive.shape)
                     log_ratio = new_log_probs - mb.old_log_probs
                     ratio = log_ratio.exp()
-                    # [8] clipped surrogate, masked to alive agents [6]
-                    if args.ratio == "per-dim":  # one clipped ratio per action dim, the terms summed
-                        dims_ratio = (
-                            action_log_probs(out, log_std, None, mb.actions, per_dim=True) - mb.old_log_probs_dims
-                        ).exp()
-                        adv = mb.advantages.unsqueeze(-1)
-                        surrogate = torch.min(
-                            dims_ratio * adv, dims_ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef) * adv
-                        ).sum(-1)
+                    if args.ratio == "per-dim":  # [8]
+                        dims_log_probs = action_log_probs(out, log_std, None, mb.actions, per_dim=True)
+                        surrogate = per_dim_surrogate((dims_log_probs - mb.old_log_probs_dims).exp(), mb.advantages,
+                                                      args.clip_coef)
                     else:
-                        surrogate = torch.min(
-                            ratio * mb.advantages, ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef) * mb.advantages
-                        )
-                    policy_loss = -masked_mean(surrogate, mb.alive)
+                        surrogate = clipped_surrogate(ratio, mb.advantages, args.clip_coef)
+                    policy_loss = -masked_mean(surrogate, mb.alive)  # [6] alive agents only
                     entropy_mean = masked_mean(entropy, mb.alive)
                     actor_loss = policy_loss - args.ent_coef * entropy_mean
-
                     new_values = critic(mb.states)
-                    target = value_norm.normalize(mb.returns)
-                    clipped = mb.old_values_norm + (new_values - mb.old_values_norm).clamp(
-                        -args.value_clip, args.value_clip
-                    )
                     value_loss = masked_mean(
-                        torch.max(
-                            F.huber_loss(new_values, target, reduction="none", delta=args.huber_delta),
-                            F.huber_loss(clipped, target, reduction="none", delta=args.huber_delta),
-                        ),
+                        clipped_value_loss(new_values, mb.old_values_norm, value_norm.normalize(mb.returns),
+                                           args.value_clip, args.huber_delta),
                         mb.alive,
                     )
                     if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
@@ -738,15 +594,8 @@ def main(args: Args) -> Path:
                             f"non-finite loss at step {global_step} (policy {float(policy_loss)}, "
                             f"value {float(value_loss)})"
                         )
-
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    torch.nn.utils.clip_grad_norm_(actor_params, args.max_grad_norm)
-                    actor_optimizer.step()
-                    critic_optimizer.zero_grad()
-                    value_loss.backward()
-                    torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                    critic_optimizer.step()
+                    gradient_step(actor_optimizer, actor_loss, actor_params, args.max_grad_norm)
+                    gradient_step(critic_optimizer, value_loss, critic.parameters(), args.max_grad_norm)
 
                     with torch.no_grad():
                         stats["policy_loss"].append(float(policy_loss))
@@ -760,18 +609,9 @@ def main(args: Args) -> Path:
             update_s = time.perf_counter() - update_start
             iteration += 1
 
-            # ---- Logging, evaluation [10], checkpoints [11] --------------------------------------------------
-            alive_rows = buffer.alive.reshape(T, E * N) > 0  # dead agents are left out, as in the losses
-            for key, history in stats.items():
-                logger.record(f"losses/{key}", float(np.mean(history)))
-            for i, value in enumerate(torch.stack(agent_entropy).mean(0).tolist()):
-                logger.record(f"policy/entropy_agent{i}", value)
-            for key, value in actor.diagnostics().items():  # std per agent, adapter norms per layer
-                logger.record(key, value)
-            logger.record(
-                "losses/explained_variance",
-                float(explained_variance(buffer.values[alive_rows], buffer.returns[alive_rows])),
-            )
+            # ---- Logs, evaluation [10], checkpoints [11] ------------------------------------------------------
+            entropy_per_agent = torch.stack(agent_entropy).mean(0).tolist()
+            record_iteration(logger, stats, entropy_per_agent, buffer, actor, critic, phase, global_step, iteration)
             if finished_returns:
                 logger.record("charts/episodic_return", float(np.mean(finished_returns)))
             if finished_wins:
@@ -779,12 +619,6 @@ def main(args: Args) -> Path:
             logger.record("charts/SPS", int(T * E / (time.perf_counter() - iteration_start)))
             logger.record("time/rollout_s", rollout_s)
             logger.record("time/update_s", update_s)
-            logger.record("params/actor_trainable", count_parameters(actor, trainable_only=True))
-            logger.record("params/trainable", count_parameters(actor, True) + count_parameters(critic, True))
-            logger.record("params/total", count_parameters(actor) + count_parameters(critic))
-            logger.record("phase", phase)
-            logger.record("time/total_timesteps", global_step)
-            logger.record("time/iterations", iteration)
             if next_eval is not None and global_step >= next_eval or global_step >= args.total_timesteps:
                 result = evaluate(actor, eval_env, spec, args.eval_episodes, args.seed + 10_000, device)
                 for key, value in result.items():
@@ -795,59 +629,11 @@ def main(args: Args) -> Path:
                 next_eval = (global_step // args.eval_interval + 1) * args.eval_interval if args.eval_interval else None
             with writing("the run's logs", run_dir):
                 logger.dump(global_step)
-            progress.update(T * E)
-            postfix = {"SPS": int(T * E / (time.perf_counter() - iteration_start)), "phase": phase}
-            if recent_returns:
-                postfix["return"] = f"{np.mean(recent_returns):.2f}"
-            if recent_wins:
-                postfix["win"] = f"{np.mean(recent_wins):.2f}"
-            progress.set_postfix(postfix)
+            show_progress(progress, T * E, iteration_start, phase, recent_returns, recent_wins)
             if iteration % args.save_interval == 0 or global_step >= args.total_timesteps or interrupt.requested:
                 save(global_step)
 
-    progress.close()
-    vec_env.close()
-    logger.close()
-    status = "interrupted" if interrupt.requested else "done"
-    print(f"{status}: {global_step} steps; checkpoint in {run_dir / 'checkpoints'}", file=sys.stderr)
-    return run_dir
-
-
-def eval_only(args: Args) -> Path:
-    """[10] Load a checkpoint, merge the adapters and evaluate deterministically."""
-    if not args.checkpoint:
-        raise ConfigError("--eval-only needs --checkpoint RUN_DIR_OR_FOLDER")
-    backbone, adapters, _ = load_checkpoint(args.checkpoint)
-    saved = eval_args(args, Args(**backbone["args"]))  # on --env, if given: zero-shot on another map
-    what = f"--checkpoint {args.checkpoint}"
-    render_mode = "rgb_array" if args.capture_gif else None
-    options = env_options(saved.env, saved.max_allies, saved.max_enemies)
-    try:
-        env = make_array_env(saved.env, render_mode=render_mode, **options)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    spec = EnvSpec.of(env)
-    clusters = backbone["arch"].get("clusters")
-    check_fits(backbone["arch"], architecture(spec, saved, clusters), what)
-    actor = make_actor(spec, saved, torch.device(args.device), clusters)
-    if adapters:
-        if saved.env != backbone["arch"]["env"]:
-            raise ConfigError(f"{what}: its adapters belong to the agents of {backbone['arch']['env']}; "
-                              f"evaluate a PS (phase-1) checkpoint on {saved.env}")
-        load_lora_state_dict(actor, adapters)
-    load_backbone(actor, with_own_agent_buffers(backbone["actor"], actor), what)
-    frames: list | None = [] if args.capture_gif else None
-    result = evaluate(
-        actor, env, spec, 1 if args.capture_gif else args.eval_episodes, args.seed + 10_000, args.device, frames
-    )
-    print(
-        f"eval ({saved.env}, {method_name(saved)}, step {backbone['global_step']}): "
-        + ", ".join(f"{k} {v:.3f}" for k, v in result.items())
-    )
-    if frames:
-        path = write_gif(frames, Path(args.checkpoint) / f"eval_{backbone['global_step']}.gif")
-        print(f"wrote {path}")
-    return Path(args.checkpoint)
+    return close_run(run_dir, progress, vec_env, logger, interrupt.requested, global_step)
 
 
 if __name__ == "__main__":

@@ -196,8 +196,9 @@ def test_smoke_with_and_without_lora_switch(tmp_path, env, rank):
     if rank:
         assert [int(float(r["phase"])) for r in rows] == [1, 1, 2, 2]
         assert last(rows, "lora/switch_max_output_diff") < 1e-5
-        adapted = [m for m in a2po.make_actor(*_spec_and_args(env), "cpu").modules() if hasattr(m, "lora_rank")]
-        n_agents = a2po.EnvSpec.of(a2po.make_array_env(env)).n_agents
+        spec, args = _spec_and_args(env)
+        adapted = [m for m in a2po.make_actor(spec, args, "cpu").modules() if hasattr(m, "lora_rank")]
+        n_agents = spec.n_agents
         n_extra = n_agents * sum(8 * (m.in_features + m.out_features) for m in adapted)
         assert last(rows, "params/actor_trainable") == n_extra
         # phase 2, agent by agent: every agent's adapters moved, each from its own samples only
