@@ -19,7 +19,7 @@ from __future__ import annotations
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -381,8 +381,13 @@ def eval_only(args: Any, args_type: type) -> Path:
     if not args.checkpoint:
         raise ConfigError("--eval-only needs --checkpoint RUN_DIR_OR_FOLDER")
     backbone, adapters, _ = load_checkpoint(args.checkpoint)
-    saved = eval_args(args, args_type(**backbone["args"]))
     what = f"--checkpoint {args.checkpoint}"
+    foreign = set(backbone["args"]) - {f.name for f in fields(args_type)}
+    if foreign:  # the other script's flags (A2PO's others_clip, MAPPO's ratio): its own script evaluates it
+        algo = backbone.get("algo", "another script")
+        raise ConfigError(f"{what} was trained by algos/{algo}_lora.py (its flags {', '.join(sorted(foreign))} "
+                          f"are not this script's): evaluate it with python algos/{algo}_lora.py --eval-only")
+    saved = eval_args(args, args_type(**backbone["args"]))
     env, spec, _ = open_env(saved.env, saved.max_allies, saved.max_enemies, "rgb_array" if args.capture_gif else None)
     clusters = backbone["arch"].get("clusters")
     check_fits(backbone["arch"], architecture(spec, saved, clusters), what)

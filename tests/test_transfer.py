@@ -244,6 +244,8 @@ def test_a2po_pretrained_and_eval_across_maps(tmp_path, capsys):
     capsys.readouterr()
     a2po.main(a2po.Args(eval_only=True, checkpoint=str(source), env="8m", eval_episodes=1))
     assert capsys.readouterr().out.startswith("eval (8m, ps, step 200)")
+    with pytest.raises(ConfigError, match=r"trained by algos/a2po_lora.py .*python algos/a2po_lora.py --eval-only"):
+        mappo.main(mappo.Args(eval_only=True, checkpoint=str(source)))  # was a TypeError from Args(**flags)
 
 
 def test_checkpoints_before_the_id_width_load_and_resume(tmp_path, source_3m):
