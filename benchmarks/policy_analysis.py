@@ -106,14 +106,13 @@ def plot_spectra(spectra: dict[str, dict[str, np.ndarray]], title: str, path: Pa
     rows = (len(names) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names, strict=False):
-        s = spectra[name]["singular_values"]
-        for i, agent in enumerate(s):
-            ax.plot(np.arange(1, len(agent) + 1), agent, marker="o", ms=3, label=f"agent {i}")
         rank = spectra[name]["rank"]
+        s = spectra[name]["singular_values"][:, : rank or None]  # beyond r the singular values are zero
+        for i, agent in enumerate(s):
+            ax.semilogy(np.arange(1, len(agent) + 1), np.maximum(agent, 1e-12), marker="o", ms=3, label=f"agent {i}")
         ax.set_title(f"{name} (r = {rank or 'full'})", fontsize=9)
         ax.set_xlabel("k", fontsize=8)
-        ax.set_yscale("symlog", linthresh=1e-4)
-        ax.set_xlim(0.5, (rank or len(s[0])) + 0.5)  # beyond r the singular values are zero
+        ax.set_xticks(np.arange(1, s.shape[1] + 1, max(1, s.shape[1] // 8)))
     for ax in axes.flat[len(names):]:
         ax.axis("off")
     axes.flat[0].set_ylabel("singular value of dW_i")

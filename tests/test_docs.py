@@ -285,6 +285,54 @@ def test_lists_start_after_a_blank_line():
     assert not problems, "a list glued to the paragraph before it (add a blank line):\n" + "\n".join(problems)
 
 
+# A result quoted in the README must stand on a page its paragraph links to. These numbers in the README's
+# prose are not results (a year, a version, a default, the CI level).
+README_NOT_RESULTS = {"2025": "the paper's year", "3.10": "the Python version", "95": "the CIs' level",
+                      "0.5": "the verdicts' threshold", "30": "the default switch, 30% of the run"}
+NUMBER = re.compile(r"(?<![\w.\-/#])(\d+(?:\.\d+)?)(?=[x%kM]?(?![\w.]|\.\d))")  # 1849, 0.36, 0.20x, 12M, 30%
+
+
+def prose_paragraphs(text: str) -> list[tuple[int, str]]:
+    """`(first line, text)` of each paragraph outside code blocks and tables."""
+    paragraphs, lines, fenced = [], [], False
+    for number, line in enumerate([*text.splitlines(), ""], 1):
+        if FENCE.match(line):
+            fenced = not fenced
+        if fenced or FENCE.match(line) or line.startswith("|") or not line.strip():
+            if lines:
+                paragraphs.append((lines[0][0], " ".join(text for _, text in lines)))
+            lines = []
+            continue
+        lines.append((number, line))
+    return paragraphs
+
+
+def quoted_numbers(paragraph: str) -> list[str]:
+    """The numbers a paragraph states (decimals, and integers from 10), outside code spans and links' targets."""
+    prose = CODE_SPAN.sub("", LINK.sub(lambda m: m.group(0).split("](")[0], paragraph))
+    return [n for n in NUMBER.findall(prose) if ("." in n or int(n) >= 10) and n not in README_NOT_RESULTS]
+
+
+def test_quoted_numbers():
+    assert quoted_numbers("scores 1849, 0.36 [0.00, 0.76] and 0.20x at 12M (30%, `--seed 7`), 5 seeds") == \
+        ["1849", "0.36", "0.00", "0.76", "0.20", "12"]
+    assert quoted_numbers("see [the 2026 grid](docs/results.md#grid-2026) v1.2.3") == ["2026"]
+
+
+def test_readme_numbers_are_on_the_pages_they_link():
+    """Every number the README's prose states stands on a page that paragraph links to (the generated
+    tables, or the page that gives the command beside its numbers)."""
+    problems = []
+    for line, paragraph in prose_paragraphs(README.read_text()):
+        targets = [t.split("#")[0] for t in LINK.findall(paragraph) if not re.match(r"^[a-zA-Z][\w+.-]*:", t)]
+        pages = "\n".join((ROOT / t).read_text() for t in targets if t.endswith(".md") and (ROOT / t).exists())
+        missing = [n for n in quoted_numbers(paragraph) if not re.search(rf"(?<![\d.]){re.escape(n)}(?!\d|\.\d)", pages)]
+        if missing:
+            problems.append(f"README.md:{line}: {', '.join(missing)} on none of the pages it links "
+                            f"({', '.join(targets) or 'no links'})")
+    assert not problems, "README numbers without their page:\n" + "\n".join(problems)
+
+
 def test_readme_is_short():
     lines = len(README.read_text().splitlines())
     assert lines <= README_MAX_LINES, f"README.md has {lines} lines, at most {README_MAX_LINES}: move detail to docs/"
