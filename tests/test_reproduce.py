@@ -253,7 +253,7 @@ def test_report_check_finds_a_stale_table(smoke_grid, tmp_path):
     _, out = smoke_grid
     folder = tmp_path / "smoke"
     folder.mkdir()
-    for name in (report.RECORD, "aggregate.md", "claims.md"):
+    for name in (report.RECORD, "aggregate.md", "claims.md", "seeds.md"):
         shutil.copy(out / name, folder / name)
     assert report.stale_tables(tmp_path) == []
     text = (folder / "claims.md").read_text()
