@@ -326,7 +326,8 @@ def test_readme_numbers_are_on_the_pages_they_link():
     for line, paragraph in prose_paragraphs(README.read_text()):
         targets = [t.split("#")[0] for t in LINK.findall(paragraph) if not re.match(r"^[a-zA-Z][\w+.-]*:", t)]
         pages = "\n".join((ROOT / t).read_text() for t in targets if t.endswith(".md") and (ROOT / t).exists())
-        missing = [n for n in quoted_numbers(paragraph) if not re.search(rf"(?<![\d.]){re.escape(n)}(?!\d|\.\d)", pages)]
+        missing = [n for n in quoted_numbers(paragraph)
+                   if not re.search(rf"(?<![\d.]){re.escape(n)}(?!\d|\.\d)", pages)]
         if missing:
             problems.append(f"README.md:{line}: {', '.join(missing)} on none of the pages it links "
                             f"({', '.join(targets) or 'no links'})")
