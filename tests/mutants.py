@@ -1,6 +1,6 @@
 """Break the layers in one place at a time and run the equivalence tests: each mutant must fail some.
 
-    python tests/mutants.py      # about 3 minutes on 2 cores
+    python tests/mutants.py      # about a minute on 2 cores (7 mutants, each caught)
 
 Shows that the tolerances of tests/_tolerance.py still catch real errors, down to an adapter off by
 one part in 1e9 (the float64 tests). Each mutant edits sb3_lorasa/lora.py and restores it, also on
