@@ -95,7 +95,7 @@ from sb3_lorasa.buffer import MultiAgentRolloutBuffer
 from sb3_lorasa.checkpoints import load_checkpoint, writing
 from sb3_lorasa.cli import GracefulInterrupt, run_cli
 from sb3_lorasa.distributions import action_distribution, action_log_probs, flat_actions, sample_actions
-from sb3_lorasa.errors import ConfigError
+from sb3_lorasa.errors import ConfigError, NonFiniteLoss
 from sb3_lorasa.evaluation import evaluate
 from sb3_lorasa.lora import add_lora, lora_parameters
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
@@ -401,10 +401,6 @@ def gradient_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, 
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
     optimizer.step()
-
-
-class NonFiniteLoss(RuntimeError):
-    pass
 
 
 # ---- A2PO pieces [13]-[16], top-level so that tests can check each on hand-made arrays ----------------

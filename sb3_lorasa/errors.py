@@ -3,3 +3,7 @@
 
 class ConfigError(ValueError):
     """A bad flag, env name or checkpoint: the scripts print it as one line and exit."""
+
+
+class NonFiniteLoss(RuntimeError):
+    """A NaN or inf loss in an update: the scripts stop in one line, keeping the last good checkpoint."""
