@@ -15,7 +15,8 @@ Implementation details (the numbers mark the code below):
      of the same sizes (`--max-allies` / `--max-enemies` pad the layout; sb3_lorasa/transfer.py):
      `--pretrained` of it gives each agent there a fresh adapter, `--eval-only --env` runs it zero-shot.
  [2] Centralised critic on [global state, one-hot agent id], shared by all agents, with value
-     normalisation (the critic predicts normalised values; GAE uses denormalised ones).
+     normalisation (the critic predicts normalised values; GAE uses denormalised ones). It is an MLP
+     on the state, so a rollout's values come in one batched pass after the rollout.
  [3] Continuous actions: the paper code's head (its `gaussian_version: 3`). The mean comes from
      `head.mean`; the std is state-independent, std = 0.5 * sigmoid(p), one p per action dim
      (per group for NPS / MTL / SePS), starting at p = 1 (std 0.37). In phase 2 each agent gets its
@@ -506,7 +507,6 @@ def main(args: Args) -> Path:
             finished_returns, finished_wins = [], []
             for _ in range(T):
                 obs = torch.as_tensor(next_obs["obs"], device=device)
-                state = torch.as_tensor(next_obs["state"], device=device)
                 masks = next_obs.get("action_mask")
                 with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
                     out, log_std, new_hidden = actor(obs[None], hidden, torch.tensor(next_starts[None], device=device))
@@ -515,8 +515,6 @@ def main(args: Args) -> Path:
                         None if log_std is None else log_std[0],
                         None if masks is None else torch.as_tensor(masks, device=device),
                     )
-                    values_norm = critic(state)
-                    values = value_norm.denormalize(values_norm)
                     log_probs_dims = None
                     if args.ratio == "per-dim":
                         log_probs_dims = action_log_probs(out[0], log_std[0], None, actions, per_dim=True)
@@ -534,7 +532,7 @@ def main(args: Args) -> Path:
                             finished_wins.append(float(info["battle_won"]))
                 buffer.add_step(
                     obs=next_obs["obs"], actions=actions.cpu().numpy(), rewards=rewards, episode_starts=next_starts,
-                    values=values, values_norm=values_norm, log_probs=log_probs, log_probs_dims=log_probs_dims,
+                    log_probs=log_probs, log_probs_dims=log_probs_dims,
                     states=next_obs["state"], alive=next_obs["alive"], action_masks=masks, hidden=hidden,
                 )
                 next_obs, next_starts, hidden = step_obs, dones.astype(np.float32), new_hidden
@@ -546,7 +544,9 @@ def main(args: Args) -> Path:
             # SB3's, on denormalised values: A_t = delta_t + gamma lambda (1 - s_t+1) A_t+1, delta_t = r_t +
             # gamma (1 - s_t+1) V_t+1 - V_t, with s_t+1 SB3's episode start of step t+1 (after the last step:
             # the `dones` given here, next_starts), so no return crosses an episode's end.
-            with torch.no_grad():
+            with torch.no_grad():  # [2] the critic's values of every step at once, then after the last step
+                values_norm = critic(torch.as_tensor(buffer.states, device=device))
+                buffer.set_values(values_norm, value_norm.denormalize(values_norm))
                 last_values = value_norm.denormalize(critic(torch.as_tensor(next_obs["state"], device=device)))
             buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
             rollout_s = time.perf_counter() - iteration_start

@@ -73,6 +73,7 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         # continuous actions: the rollout's log-prob of each action dim (for a per-dimension PPO ratio)
         self.log_probs_dims = np.zeros((T, E, N, self.action_dims), np.float32) if self.action_dims else None
         self._chunks: tuple | None = None  # ((chunk_len, device), chunked fields) until the buffer changes
+        self._no_values = torch.zeros(E * N)
 
     def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
         super().compute_returns_and_advantage(last_values, dones)
@@ -84,8 +85,6 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         actions: np.ndarray,
         rewards: np.ndarray,
         episode_starts: np.ndarray,
-        values: torch.Tensor,
-        values_norm: torch.Tensor,
         log_probs: torch.Tensor,
         states: np.ndarray,
         alive: np.ndarray,
@@ -94,7 +93,8 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         log_probs_dims: torch.Tensor | None = None,
     ) -> None:
         """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`.
-        `log_probs_dims` `(E, N, A)`: the log-prob of each action dim (continuous actions; else not kept)."""
+        `log_probs_dims` `(E, N, A)`: the log-prob of each action dim (continuous actions; else not kept).
+        The critic's values come after the rollout, all steps at once: `set_values`."""
         pos, E, N = self.pos, self.num_envs, self.n_agents
         self._chunks = None
         self.states[pos] = states
@@ -102,7 +102,6 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         if self.action_masks is not None:
             self.action_masks[pos] = action_masks
         self.hidden[pos] = hidden.cpu().numpy()
-        self.values_norm[pos] = values_norm.cpu().numpy()
         if log_probs_dims is not None:
             self.log_probs_dims[pos] = log_probs_dims.cpu().numpy()
         self.add(
@@ -110,9 +109,16 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
             actions.reshape(E * N, -1),
             rewards.reshape(E * N),
             np.repeat(episode_starts, N),
-            values.reshape(-1),
+            self._no_values,  # filled by set_values
             log_probs.reshape(-1),
         )
+
+    def set_values(self, values_norm: torch.Tensor, values: torch.Tensor) -> None:
+        """The critic's normalised and denormalised values of every stored step, `(T, E, N)` each:
+        one batched pass of the critic over `self.states` after the rollout, not one per step."""
+        self._chunks = None
+        self.values_norm[:] = values_norm.cpu().numpy()
+        self.values[:] = values.cpu().numpy().reshape(self.values.shape)
 
     def per_agent(self, array: np.ndarray) -> np.ndarray:
         """View an SB3 field `(T, E*N, ...)` as `(T, E, N, ...)`."""

@@ -222,11 +222,14 @@ class RecurrentActor(nn.Module):
 
 class Critic(nn.Module):
     """Centralised value function on `[global state, one-hot agent id]`, shared by all agents
-    (`id_width`: see `agent_ids`)."""
+    (`id_width`: see `agent_ids`): LayerNorm -> fc 64 -> ReLU -> fc 64 -> ReLU -> fc 1.
+
+    The forward gives every agent exactly this network's value, at about the cost of one agent
+    for the widest layer (see `forward`)."""
 
     def __init__(self, state_dim: int, n_agents: int, hidden_size: int = 64, id_width: int | None = None) -> None:
         super().__init__()
-        self.n_agents = n_agents
+        self.n_agents, self.state_dim = n_agents, state_dim
         self.register_buffer("agent_ids", agent_ids(n_agents, id_width))
         in_size = state_dim + self.agent_ids.shape[1]
 
@@ -246,10 +249,27 @@ class Critic(nn.Module):
         )
 
     def forward(self, state: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
-        """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`."""
-        ids = self.agent_ids if agents is None else self.agent_ids[agents]
-        state = state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1])
-        return self.net(torch.cat([state, ids.expand(*state.shape[:-1], ids.shape[-1])], dim=-1)).squeeze(-1)
+        """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`.
+
+        Equal to `self.net(cat([state, id_i]))` for each agent i (tests/test_networks.py), without
+        building that `(..., n_agents, S + width)` input. Every id row is one-hot (or all zeros
+        without an id), so it has the same mean and spread for every agent: LayerNorm's statistics,
+        and the first layer applied to the state's columns, are the same for all agents and are
+        computed once per state. Only the id's columns differ per agent. On MMM2 (state 322, 10
+        agents) this cuts the critic's multiply-adds about 4x.
+        """
+        ids = self.agent_ids if agents is None else self.agent_ids[agents]  # (n, width)
+        norm, first = self.net[0], self.net[1]
+        S, width = self.state_dim, ids.shape[-1]
+        ones = 1.0 if width else 0.0  # the 1s in each id row
+        # LayerNorm's mean and (biased) variance over the D = S + width features of [state, id_i]
+        mean = (state.sum(-1, keepdim=True) + ones) / (S + width)
+        squares = (state - mean).square().sum(-1, keepdim=True) + ones * (1 - mean) ** 2 + (width - ones) * mean**2
+        inv_std = torch.rsqrt(squares / (S + width) + norm.eps)
+        state_part = ((state - mean) * inv_std) * norm.weight[:S] + norm.bias[:S]  # (..., S)
+        id_part = ((ids - mean.unsqueeze(-1)) * inv_std.unsqueeze(-1)) * norm.weight[S:] + norm.bias[S:]  # (..., n, w)
+        x = F.linear(state_part, first.weight[:, :S], first.bias).unsqueeze(-2) + F.linear(id_part, first.weight[:, S:])
+        return self.net[5](torch.relu(self.net[3](torch.relu(x)))).squeeze(-1)
 
 
 class ValueNormalizer:

@@ -212,13 +212,12 @@ def fill_buffer(buffer: MultiAgentRolloutBuffer, rng: np.random.Generator, rando
             rng.normal(size=(E, N)).astype(np.float32),
             (rng.random(E) < (0.1 if random_masks else 0.0)).astype(np.float32),
             torch.randn(E, N),
-            torch.randn(E, N),
-            torch.randn(E, N),
             rng.normal(size=(E, 9)).astype(np.float32),
             (rng.random((E, N)) < (0.9 if random_masks else 1.0)).astype(np.float32),
             (rng.random((E, N, ACT)) < (0.7 if random_masks else 1.0)).astype(np.float32),
             torch.randn(E, N, H),
         )
+    buffer.set_values(torch.randn(T, E, N), torch.randn(T, E, N))
     buffer.compute_returns_and_advantage(torch.zeros(E * N), np.zeros(E * N))
 
 
