@@ -140,8 +140,8 @@ def test_chunk_layout_and_recomputed_log_probs_match_the_rollout():
             dist = action_distribution(out[0], None, torch.tensor(masks))
             actions = dist.get_actions()
             log_probs = dist.log_prob(actions).reshape(E, N)
-        buffer.add_step(obs, actions.reshape(E, N).numpy(), np.zeros((E, N), np.float32), starts, log_probs, np.zeros((E, 3), np.float32),
-                        np.ones((E, N), np.float32), masks, hidden)  # fmt: skip
+        buffer.add_step(obs, actions.reshape(E, N).numpy(), np.zeros((E, N), np.float32), starts, log_probs,
+                        np.zeros((E, 3), np.float32), np.ones((E, N), np.float32), masks, hidden)  # fmt: skip
         hidden, starts = new_hidden, np.float32(t % 7 == 6) * np.ones(E, np.float32)
 
     stored = buffer.per_agent(buffer.log_probs)
