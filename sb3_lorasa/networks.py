@@ -252,23 +252,23 @@ class Critic(nn.Module):
         """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`.
 
         Equal to `self.net(cat([state, id_i]))` for each agent i (tests/test_networks.py), without
-        building that `(..., n_agents, S + width)` input. Every id row is one-hot (or all zeros
-        without an id), so it has the same mean and spread for every agent: LayerNorm's statistics,
-        and the first layer applied to the state's columns, are the same for all agents and are
-        computed once per state. Only the id's columns differ per agent. On MMM2 (state 322, 10
-        agents) this cuts the critic's multiply-adds about 4x.
+        building that `(..., n_agents, S + width)` input. Every id row is one-hot (or empty without an
+        id), so LayerNorm's mean and std are the same for every agent. Agent i's first layer then
+        differs from the first agent's by a constant vector times LayerNorm's 1 / std:
+
+            fc1(LN([s, id_i])) = fc1(LN([s, id_0])) + (1 / std) * W1[:, ids] (g[ids] * (id_i - id_0))
+
+        (g: LayerNorm's weight), so LayerNorm and fc1 run once per state, not once per agent. On
+        MMM2 (state 322, 10 agents) that cuts the critic's multiply-adds about 4x.
         """
         ids = self.agent_ids if agents is None else self.agent_ids[agents]  # (n, width)
-        norm, first = self.net[0], self.net[1]
-        S, width = self.state_dim, ids.shape[-1]
-        ones = 1.0 if width else 0.0  # the 1s in each id row
-        # LayerNorm's mean and (biased) variance over the D = S + width features of [state, id_i]
-        mean = (state.sum(-1, keepdim=True) + ones) / (S + width)
-        squares = (state - mean).square().sum(-1, keepdim=True) + ones * (1 - mean) ** 2 + (width - ones) * mean**2
-        inv_std = torch.rsqrt(squares / (S + width) + norm.eps)
-        state_part = ((state - mean) * inv_std) * norm.weight[:S] + norm.bias[:S]  # (..., S)
-        id_part = ((ids - mean.unsqueeze(-1)) * inv_std.unsqueeze(-1)) * norm.weight[S:] + norm.bias[S:]  # (..., n, w)
-        x = F.linear(state_part, first.weight[:, :S], first.bias).unsqueeze(-2) + F.linear(id_part, first.weight[:, S:])
+        norm, fc1 = self.net[0], self.net[1]
+        S = self.state_dim
+        first = torch.cat([state, ids[0].expand(*state.shape[:-1], ids.shape[-1])], dim=-1)
+        # LayerNorm that also returns its 1 / std (a function of the state only, so it needs no gradient)
+        normed, _, inv_std = torch.native_layer_norm(first, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        offsets = F.linear((ids - ids[0]) * norm.weight[S:], fc1.weight[:, S:])  # (n, hidden), from parameters only
+        x = F.linear(normed, fc1.weight, fc1.bias).unsqueeze(-2) + inv_std.unsqueeze(-1) * offsets
         return self.net[5](torch.relu(self.net[3](torch.relu(x)))).squeeze(-1)
 
 
