@@ -71,6 +71,13 @@ Implementation details (the numbers mark the code below):
 [15] The k-th agent of the order clips its corrected ratio at eps * (0.5 * k / N + 0.5).
 [16] Loop orders: `agent` (each agent runs all epochs, then the next) or `ppo` (every epoch loops
      over the agents). One agent reduces every A2PO piece to MAPPO's (tests/test_a2po.py).
+[17] Beyond the paper (sb3_lorasa/beyond.py, docs/phase2.md "Beyond the paper"; off by default, this
+     package's question, not the paper's method): `--alternate K` trains the adapters for K iterations
+     after the switch, then the shared backbone for K with the adapters frozen, and so on (phase 1's
+     Adam keeps the backbone's moments, the adapters join it as a second parameter group);
+     `--lora-bias` adds per-agent deltas on the biases and the LayerNorm affine parameters;
+     `--lora-critic frozen|trained` gives the critic per-agent adapters, its own weights frozen or
+     trained on. Every delta starts at zero, so policy and values are unchanged at the switch.
 
 The differences from the paper's code that both scripts share are listed in algos/mappo_lora.py.
 """
@@ -91,13 +98,14 @@ import torch.nn.functional as F
 import tyro
 from tqdm import tqdm
 
+from sb3_lorasa.beyond import add_critic_lora, alternate_block, phase2_actor_optimizer
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
 from sb3_lorasa.checkpoints import load_checkpoint, writing
 from sb3_lorasa.cli import GracefulInterrupt, run_cli
 from sb3_lorasa.distributions import action_distribution, action_log_probs, flat_actions, sample_actions
 from sb3_lorasa.errors import ConfigError, NonFiniteLoss
 from sb3_lorasa.evaluation import evaluate
-from sb3_lorasa.lora import add_lora, lora_parameters
+from sb3_lorasa.lora import add_lora
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
 from sb3_lorasa.provenance import run_metadata, warn_version_changes
 from sb3_lorasa.run import (
@@ -203,6 +211,16 @@ class Args:
     its recent slope is <= half its steepest, between 10% and 70% of the budget (sb3_lorasa/switch.py)"""
     lora_layers: tuple[str, ...] = ACTOR_LAYERS
     """actor layers that get adapters (for the placement ablation)"""
+    # ---- Beyond the paper: phase-2 options it names as future work [17] -----------------------------------
+    alternate: int = 0
+    """after the switch, blocks of this many iterations train the adapters (the shared backbone frozen), then
+    the backbone (the adapters frozen), and so on, each set with its own Adam moments (0: adapters only) [17]"""
+    lora_bias: bool = False
+    """phase 2 also trains per-agent, zero-initialised deltas on the biases of the adapted layers and on the
+    actor's LayerNorm affine parameters (obs_norm, gru_norm) [17]"""
+    lora_critic: Literal["none", "frozen", "trained"] = "none"
+    """per-agent adapters on the critic's layers in phase 2, with the actor's rank, init, full-rank rule and
+    learning rate; frozen: the critic's own weights stop training; trained: they train on [17]"""
     # ---- Transfer: a pretrained backbone, on its map or another one [1] ------------------------------
     pretrained: str | None = None
     """start from this PS run or checkpoint, loaded as weights only (a checkpoint from anyone is safe):
@@ -359,6 +377,11 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         (
             args.rank == 0 or args.switch_step != "auto" or args.eval_interval > 0,
             "--switch-step auto decides on the evals: it needs --eval-interval > 0",
+        ),
+        (args.alternate >= 0, f"--alternate must be >= 0, got {args.alternate}"),
+        (
+            args.rank > 0 or not (args.alternate or args.lora_bias or args.lora_critic != "none"),
+            "--alternate, --lora-bias and --lora-critic act in phase 2: they need --rank > 0",
         ),
         (args.pretrained is not None or args.pretrained_critic == "transfer", "--pretrained-critic needs --pretrained"),
         (
@@ -547,21 +570,23 @@ def main(args: Args) -> Path:
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
     phase, global_step, iteration = 1, 0, 0
+    switch_iteration = None  # the iteration phase 2 started at
     evals: list[tuple[int, float]] = []  # phase-1 (step, metric), for --switch-step auto
     arch = architecture(spec, args, clusters)  # what a checkpoint loaded into this run must match
 
     def start_lora_phase(probe_obs: torch.Tensor, probe_hidden: torch.Tensor) -> float:
-        """[9] Freeze the backbone, add per-agent adapters, optimise only them. Returns the max
-        change of the actor's output on a probe batch (0 up to float rounding)."""
-        nonlocal actor_optimizer, phase
+        """[9] Freeze the backbone, add per-agent adapters, optimise only them (with the options of
+        [17]). Returns the max change of the actor's output on a probe batch (0 up to float rounding)."""
+        nonlocal actor_optimizer, phase, switch_iteration
         starts = torch.zeros(1, probe_obs.shape[0], device=device)
         with torch.no_grad():
             before = actor(probe_obs[None], probe_hidden, starts)
             full_rank = full_rank_layers(actor, args.rank, args.lora_full_rank, args.lora_layers)
-            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank)
+            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank, args.lora_bias)
             after = actor(probe_obs[None], probe_hidden, starts)
-        actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
-        phase = 2
+        actor_optimizer = phase2_actor_optimizer(actor, actor_optimizer, args)
+        add_critic_lora(critic, critic_optimizer, args)
+        phase, switch_iteration = 2, iteration
         return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
 
     if pretrained is not None:  # [9] phase 2 from it (--rank > 0), or all of it fine-tuned (--rank 0)
@@ -571,7 +596,7 @@ def main(args: Args) -> Path:
 
     # ---- Run folder, logger and envs, restored exactly on --resume [11] -----------------------------
     if resumed:
-        actor_optimizer, phase, global_step, iteration, evals = restore_training_state(
+        actor_optimizer, phase, global_step, iteration, evals, switch_iteration = restore_training_state(
             resumed, args, arch, metadata, actor, critic, value_norm, actor_optimizer, critic_optimizer,
             extra_rngs={"order_rng": order_rng},
         )
@@ -586,6 +611,7 @@ def main(args: Args) -> Path:
             run_dir, step, algo=ALGO, args=args, metadata=metadata, arch=arch, actor=actor, critic=critic,
             value_norm=value_norm, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer,
             phase=phase, iteration=iteration, evals=evals, envs_now=envs_now, extra_rngs={"order_rng": order_rng},
+            switch_iteration=switch_iteration,
         )
 
     if args.pretrained and phase == 1 and args.rank > 0:
@@ -608,6 +634,9 @@ def main(args: Args) -> Path:
                     f"step {global_step}: switched to LoRA fine-tuning (rank {args.rank}); "
                     f"max policy output change {diff:.2e}"
                 )
+            if phase == 2 and args.alternate:  # [17] blocks of --alternate iterations: adapters, backbone, ...
+                logger.record("lora/trains_backbone", int(alternate_block(actor, iteration - switch_iteration,
+                                                                          args.alternate)))
 
             # ---- Rollout [4] ----------------------------------------------------------------------------
             buffer.reset()

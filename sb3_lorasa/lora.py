@@ -22,6 +22,10 @@ sizes (hidden 64, rank 8) that is cheaper than two thin matmuls `(x A^T) B^T`
 
 `merge_lora` folds the adapters into plain per-agent weights for inference (paper Algorithm 3).
 
+Beyond the paper (`--lora-bias`, docs/phase2.md): `add_lora(..., bias=True)` also gives each adapted
+layer a per-agent, zero-initialised bias delta `lora_bias (n_agents, out)`, so agent i uses
+`b[g(i)] + lora_bias[i]`, and each `AgentLayerNorm` per-agent deltas on its affine parameters.
+
 Two fast paths, both exact:
  - Outside autograd (rollouts, evaluation) a layer forms its per-agent weights once and reuses
    them until a parameter changes: the cache is keyed on the parameters' identities and version
@@ -45,6 +49,8 @@ __all__ = [
     "LORA_INITS",
     "AgentLinear",
     "AgentGRU",
+    "AgentLayerNorm",
+    "adapter_pair",
     "add_lora",
     "lora_parameters",
     "merge_lora",
@@ -52,10 +58,23 @@ __all__ = [
     "lora_state_dict",
     "load_lora_state_dict",
     "agent_layers",
+    "agent_norms",
     "narrow_layers",
 ]
 
 LORA_INITS = ("peft", "authors")
+
+
+def adapter_pair(
+    n_agents: int, in_features: int, out_features: int, rank: int, init: str, device=None, dtype=None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`(A (n_agents, rank, in), B (n_agents, out, rank))` with B A = 0: "peft" draws A from `nn.Linear`'s
+    kaiming-uniform, U(+-1/sqrt(in)), and sets B = 0; "authors" sets A = 0 and draws B with fan-in r."""
+    lora_A = torch.zeros(n_agents, rank, in_features, device=device, dtype=dtype)
+    lora_B = torch.zeros(n_agents, out_features, rank, device=device, dtype=dtype)
+    for i in range(n_agents):  # kaiming-uniform(a = sqrt(5)) bounds by the fan-in: in for A, r for B
+        nn.init.kaiming_uniform_(lora_A[i] if init == "peft" else lora_B[i], a=math.sqrt(5))
+    return lora_A, lora_B
 
 
 def _default_groups(n_agents: int, n_groups: int) -> torch.Tensor:
@@ -71,7 +90,8 @@ class AgentLinear(nn.Module):
 
     Parameters: `weight (n_groups, out, in)`, `bias (n_groups, out)`; after `add_lora(rank)` also
     `lora_A (n_agents, rank, in)` and `lora_B (n_agents, out, rank)` with `scaling = alpha / rank`,
-    or after `add_lora(rank, full_rank=True)` a full-rank `lora_delta (n_agents, out, in)`, scaling 1.
+    or after `add_lora(rank, full_rank=True)` a full-rank `lora_delta (n_agents, out, in)`, scaling 1;
+    after `add_bias_delta()` a per-agent bias delta `lora_bias (n_agents, out)`.
     `group_of_agent (n_agents,)` is a buffer, so it is saved in the state dict.
     """
 
@@ -117,6 +137,7 @@ class AgentLinear(nn.Module):
         self.lora_A: nn.Parameter | None = None
         self.lora_B: nn.Parameter | None = None
         self.lora_delta: nn.Parameter | None = None
+        self.lora_bias: nn.Parameter | None = None
         self._cache: tuple | None = None  # (key, tensors, params) of the last no-grad call
         self.reset_parameters()
         self._refresh_identity()
@@ -148,8 +169,8 @@ class AgentLinear(nn.Module):
 
     @property
     def adapted(self) -> bool:
-        """Whether the layer has per-agent adapters (a low-rank product or a full-rank delta)."""
-        return self.lora_A is not None or self.lora_delta is not None
+        """Whether the layer has per-agent adapters (a low-rank product, a full-rank delta, a bias delta)."""
+        return self.lora_A is not None or self.lora_delta is not None or self.lora_bias is not None
 
     def add_lora(self, rank: int, alpha: float | None = None, init: str = "peft", full_rank: bool = False) -> None:
         """Add per-agent adapters of rank `rank`; the output is unchanged (B A = 0 at the start).
@@ -162,7 +183,7 @@ class AgentLinear(nn.Module):
         trains that delta itself, `lora_delta (n_agents, out, in)`, zero at the start, with scaling 1
         (the authors' code on such narrow layers); `rank` and `alpha` then play no part.
         """
-        if self.adapted:
+        if self.lora_A is not None or self.lora_delta is not None:
             raise ValueError("AgentLinear.add_lora: this layer already has adapters")
         if not isinstance(rank, int) or isinstance(rank, bool) or rank < 1:
             raise ValueError(f"AgentLinear.add_lora: rank must be a positive int, got {rank!r}")
@@ -176,13 +197,19 @@ class AgentLinear(nn.Module):
         alpha = float(rank if alpha is None else alpha)
         if not math.isfinite(alpha) or alpha <= 0:
             raise ValueError(f"AgentLinear.add_lora: alpha must be a positive number, got {alpha!r}")
-        lora_A = torch.zeros(self.n_agents, rank, self.in_features, device=device, dtype=dtype)
-        lora_B = torch.zeros(self.n_agents, self.out_features, rank, device=device, dtype=dtype)
-        for i in range(self.n_agents):  # kaiming-uniform(a = sqrt(5)) bounds by the fan-in: in for A, r for B
-            nn.init.kaiming_uniform_(lora_A[i] if init == "peft" else lora_B[i], a=math.sqrt(5))
+        lora_A, lora_B = adapter_pair(self.n_agents, self.in_features, self.out_features, rank, init, device, dtype)
         self.lora_A, self.lora_B = nn.Parameter(lora_A), nn.Parameter(lora_B)
         self.lora_rank = rank
         self.lora_alpha = alpha
+
+    def add_bias_delta(self) -> None:
+        """`--lora-bias`: a per-agent bias delta `lora_bias (n_agents, out)`, zero at the start."""
+        if self.bias is None:
+            raise ValueError("AgentLinear.add_bias_delta: this layer has no bias")
+        if self.lora_bias is not None:
+            raise ValueError("AgentLinear.add_bias_delta: this layer already has a bias delta")
+        self.lora_bias = nn.Parameter(torch.zeros(self.n_agents, self.out_features, device=self.bias.device,
+                                                  dtype=self.bias.dtype))
 
     def delta_weight(self) -> torch.Tensor:
         """The per-agent deltas `(alpha / r) B_i A_i` (or the full-rank `D_i`), shape `(n_agents, out, in)`."""
@@ -215,10 +242,14 @@ class AgentLinear(nn.Module):
             return None
         n = self.n_agents if agents is None else len(agents)
         if self.n_groups == 1:
-            return self.bias[0].expand(n, -1)
-        if self.identity_groups:
-            return self.bias if agents is None else self.bias[agents]
-        return self.bias[self.group_of_agent if agents is None else self.group_of_agent[agents]]
+            base = self.bias[0].expand(n, -1)
+        elif self.identity_groups:
+            base = self.bias if agents is None else self.bias[agents]
+        else:
+            base = self.bias[self.group_of_agent if agents is None else self.group_of_agent[agents]]
+        if self.lora_bias is None:
+            return base
+        return base + (self.lora_bias if agents is None else self.lora_bias[agents])  # b[g(i)] + lora_bias_i
 
     def effective_params(self, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """`(weight, bias)` to apply with `apply_agent_linear`; shared layers keep a 2-D weight.
@@ -246,7 +277,7 @@ class AgentLinear(nn.Module):
     def _cached(self) -> tuple:
         """`(weight, bias, weight (N, in, out), bias (N, 1, out))` of all agents, outside autograd."""
         params = self._parameters  # not nn.Module's __getattr__: this runs for every layer at every rollout step
-        names = ("weight", "bias", "lora_A", "lora_B", "lora_delta")
+        names = ("weight", "bias", "lora_A", "lora_B", "lora_delta", "lora_bias")
         own = (*(params.get(name) for name in names), self.group_of_agent)
         key = [self.lora_alpha, torch.is_inference_mode_enabled()]
         for t in own:
@@ -294,6 +325,8 @@ class AgentLinear(nn.Module):
             text += f", lora_rank={self.lora_rank}, lora_alpha={self.lora_alpha:g}"
         if self.lora_delta is not None:
             text += ", lora_full_rank=True"
+        if self.lora_bias is not None:
+            text += ", lora_bias=True"
         return text
 
 
@@ -402,6 +435,56 @@ class AgentGRU(nn.Module):
         return torch.stack(outputs, 1 if agent_major else 0), h
 
 
+class AgentLayerNorm(nn.LayerNorm):
+    """`nn.LayerNorm` over the last axis of `(..., n_agents, features)` whose affine parameters can take
+    per-agent deltas (`--lora-bias`): agent i uses `(weight + lora_weight[i], bias + lora_bias[i])`.
+
+    Without deltas it is `nn.LayerNorm` itself (the same state dict and the same arithmetic). After
+    `add_lora()` the deltas `lora_weight`, `lora_bias (n_agents, features)` start at zero; `merge_lora`
+    turns `weight` and `bias` into per-agent `(n_agents, features)` parameters.
+    """
+
+    def __init__(self, features: int, n_agents: int) -> None:
+        super().__init__(features)
+        self.n_agents = n_agents
+        self.lora_weight: nn.Parameter | None = None
+        self.lora_bias: nn.Parameter | None = None
+
+    @property
+    def adapted(self) -> bool:
+        return self.lora_weight is not None
+
+    def add_lora(self) -> None:
+        if self.adapted or self.weight.dim() != 1:
+            raise ValueError("AgentLayerNorm.add_lora: this norm already has per-agent affine parameters")
+        shape, device, dtype = (self.n_agents, *self.normalized_shape), self.weight.device, self.weight.dtype
+        self.lora_weight = nn.Parameter(torch.zeros(shape, device=device, dtype=dtype))
+        self.lora_bias = nn.Parameter(torch.zeros(shape, device=device, dtype=dtype))
+
+    def agent_affine(self, agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each agent's `(weight, bias)`, `(n_agents or len(agents), features)` each."""
+        weight, bias = self.weight, self.bias
+        if self.adapted:
+            weight, bias = weight + self.lora_weight, bias + self.lora_bias
+        if weight.dim() == 1:
+            weight, bias = weight.expand(self.n_agents, -1), bias.expand(self.n_agents, -1)
+        return (weight, bias) if agents is None else (weight[agents], bias[agents])
+
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None, agent_major: bool = False) -> torch.Tensor:
+        """`x (..., n, features)`, or `(n, ..., features)` with `agent_major`; n is n_agents or len(agents)."""
+        if not self.adapted and self.weight.dim() == 1:
+            return super().forward(x)
+        weight, bias = self.agent_affine(agents)
+        if agent_major:  # (n, features) -> (n, 1, ..., 1, features)
+            weight, bias = (t.reshape(len(t), *[1] * (x.dim() - 2), t.shape[-1]) for t in (weight, bias))
+        return F.layer_norm(x, self.normalized_shape, None, None, self.eps) * weight + bias
+
+
+def agent_norms(module: nn.Module) -> dict[str, AgentLayerNorm]:
+    """All `AgentLayerNorm` layers of `module` by qualified name."""
+    return {name: m for name, m in module.named_modules() if isinstance(m, AgentLayerNorm)}
+
+
 def agent_layers(module: nn.Module) -> dict[str, AgentLinear]:
     """All `AgentLinear` layers of `module` by qualified name (GRU projections included)."""
     return {name: m for name, m in module.named_modules() if isinstance(m, AgentLinear)}
@@ -438,12 +521,15 @@ def add_lora(
     layers: Iterable[str] | None = None,
     init: str = "peft",
     full_rank: Iterable[str] = (),
+    bias: bool = False,
 ) -> nn.Module:
     """Phase 2 of LoRASA: freeze every parameter of `module`, then add trainable per-agent adapters.
 
     `layers` picks layers by name (default: every agent-indexed layer); `init` is the adapters'
     initialisation (`AgentLinear.add_lora`); the layers named in `full_rank` (a subset of `layers`)
-    get a full-rank, zero-initialised delta instead of a rank-r product. Returns `module`.
+    get a full-rank, zero-initialised delta instead of a rank-r product. `bias` (`--lora-bias`, beyond
+    the paper) also adds zero-initialised per-agent deltas on the biases of those layers and on the
+    affine parameters of every `AgentLayerNorm`. Returns `module`.
     """
     targets = _select(agent_layers(module), layers)
     if not targets:
@@ -453,14 +539,22 @@ def add_lora(
         p.requires_grad_(False)
     for name, layer in targets.items():
         layer.add_lora(rank, alpha, init, full_rank=name in full)
+        if bias and layer.bias is not None:
+            layer.add_bias_delta()
+    if bias:
+        for norm in agent_norms(module).values():
+            norm.add_lora()
     return module
 
 
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
-    """The adapter parameters (`lora_A`, `lora_B` or `lora_delta` of every adapted layer)."""
+    """The adapter parameters (`lora_A`, `lora_B` or `lora_delta`, and `lora_bias`, of every adapted
+    layer, then the affine deltas of every adapted `AgentLayerNorm`)."""
     params = []
     for layer in agent_layers(module).values():
-        params += [p for p in (layer.lora_A, layer.lora_B, layer.lora_delta) if p is not None]
+        params += [p for p in (layer.lora_A, layer.lora_B, layer.lora_delta, layer.lora_bias) if p is not None]
+    for norm in agent_norms(module).values():
+        params += [p for p in (norm.lora_weight, norm.lora_bias) if p is not None]
     return params
 
 
@@ -482,8 +576,15 @@ def merge_lora(module: nn.Module) -> nn.Module:
         layer.n_groups = layer.n_agents
         layer.group_of_agent = torch.arange(layer.n_agents, device=weight.device)
         layer._refresh_identity()
-        layer.lora_A = layer.lora_B = layer.lora_delta = None
+        layer.lora_A = layer.lora_B = layer.lora_delta = layer.lora_bias = None
         layer.lora_rank, layer.lora_alpha = 0, 0.0
+    for norm in agent_norms(merged).values():
+        if not norm.adapted:
+            continue
+        with torch.no_grad():
+            weight, bias = (t.clone() for t in norm.agent_affine())
+        norm.weight, norm.bias = nn.Parameter(weight, requires_grad=False), nn.Parameter(bias, requires_grad=False)
+        norm.lora_weight = norm.lora_bias = None
     return merged
 
 
@@ -494,7 +595,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 def lora_state_dict(module: nn.Module) -> dict[str, dict]:
     """Adapters only, a small file to ship beside the backbone: `{layer name: {"lora_A", "lora_B",
-    "alpha"}}`, or `{layer name: {"delta"}}` for a full-rank delta."""
+    "alpha"}}`, or `{layer name: {"delta"}}` for a full-rank delta, plus `"bias_delta"` with a bias
+    delta; `{norm name: {"weight_delta", "bias_delta"}}` for an adapted `AgentLayerNorm`."""
     state = {}
     for name, layer in agent_layers(module).items():
         if layer.lora_delta is not None:
@@ -505,6 +607,14 @@ def lora_state_dict(module: nn.Module) -> dict[str, dict]:
                 "lora_B": layer.lora_B.detach().clone(),
                 "alpha": layer.lora_alpha,
             }
+        if layer.lora_bias is not None:
+            state.setdefault(name, {})["bias_delta"] = layer.lora_bias.detach().clone()
+    for name, norm in agent_norms(module).items():
+        if norm.adapted:
+            state[name] = {
+                "weight_delta": norm.lora_weight.detach().clone(),
+                "bias_delta": norm.lora_bias.detach().clone(),
+            }
     return state
 
 
@@ -512,6 +622,12 @@ def _check_adapter_entry(name: str, layer: AgentLinear, entry: dict) -> None:
     """A saved adapter must fit its layer: shapes, and the kind and rank of adapters it already has."""
     what = f"load_lora_state_dict: layer {name!r}:"
     fits = f"(n_agents={layer.n_agents}, in={layer.in_features}, out={layer.out_features})"
+    if "bias_delta" in entry:
+        if layer.bias is None or tuple(entry["bias_delta"].shape) != (layer.n_agents, layer.out_features):
+            raise ValueError(f"{what} saved bias delta {tuple(entry['bias_delta'].shape)} does not fit {fits}")
+    if layer.adapted and ("bias_delta" in entry) != (layer.lora_bias is not None):
+        has = ("the file", "the module") if "bias_delta" in entry else ("the module", "the file")
+        raise ValueError(f"{what} {has[0]} has a per-agent bias delta (--lora-bias), {has[1]} none")
     if "delta" in entry:
         delta = entry["delta"]
         if tuple(delta.shape) != (layer.n_agents, layer.out_features, layer.in_features):
@@ -530,39 +646,66 @@ def _check_adapter_entry(name: str, layer: AgentLinear, entry: dict) -> None:
         raise ValueError(f"{what} rank mismatch (module {layer.lora_rank}, file {A.shape[1]})")
 
 
+def _check_norm_entry(name: str, norm: AgentLayerNorm, entry: dict) -> None:
+    shape = (norm.n_agents, *norm.normalized_shape)
+    saved = {key: tuple(entry[key].shape) for key in ("weight_delta", "bias_delta")}
+    if any(s != shape for s in saved.values()):
+        raise ValueError(f"load_lora_state_dict: norm {name!r}: saved deltas {saved} do not fit {shape}")
+
+
 def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module:
     """Load adapters saved by `lora_state_dict`. Layers without adapters get them (frozen backbone).
 
-    The saved layer set, agent count, kinds (rank-r or full-rank) and ranks must match the module;
-    a mismatch raises `ValueError` naming it. Returns `module`.
+    The saved layer set, agent count, kinds (rank-r or full-rank, with or without bias and LayerNorm
+    deltas) and ranks must match the module; a mismatch raises `ValueError` naming it. Returns `module`.
     """
-    layers = agent_layers(module)
-    adapted = {n for n, layer in layers.items() if layer.adapted}
-    unknown = sorted(set(state) - set(layers))
+    layers, norms = agent_layers(module), agent_norms(module)
+    adapted = {n for n, layer in {**layers, **norms}.items() if layer.adapted}
+    unknown = sorted(set(state) - set(layers) - set(norms))
     if unknown:
         raise ValueError(f"load_lora_state_dict: saved adapters for layers the module does not have: {unknown}")
     if adapted and adapted != set(state):
+        saved_norms, own_norms = sorted(set(state) & set(norms)), sorted(adapted & set(norms))
+        if saved_norms != own_norms:
+            raise ValueError(f"load_lora_state_dict: LayerNorm deltas (--lora-bias) mismatch: module has them on "
+                             f"{own_norms}, file on {saved_norms}")
         raise ValueError(
             f"load_lora_state_dict: layer set mismatch: module has adapters on {sorted(adapted)}, "
             f"file has {sorted(state)}"
         )
     for name, entry in state.items():
-        _check_adapter_entry(name, layers[name], entry)
+        if name in norms:
+            _check_norm_entry(name, norms[name], entry)
+        else:
+            _check_adapter_entry(name, layers[name], entry)
     if not adapted:
         for p in module.parameters():
             p.requires_grad_(False)
     for name, entry in state.items():
+        if name in norms:
+            norm = norms[name]
+            if not norm.adapted:
+                norm.add_lora()
+            with torch.no_grad():
+                norm.lora_weight.copy_(entry["weight_delta"])
+                norm.lora_bias.copy_(entry["bias_delta"])
+            continue
         layer = layers[name]
         if "delta" in entry:
             if layer.lora_delta is None:
                 layer.add_lora(1, full_rank=True)
             with torch.no_grad():
                 layer.lora_delta.copy_(entry["delta"])
-            continue
-        if layer.lora_A is None:
-            layer.add_lora(int(entry["lora_A"].shape[1]), entry["alpha"])
-        with torch.no_grad():
-            layer.lora_A.copy_(entry["lora_A"])
-            layer.lora_B.copy_(entry["lora_B"])
-        layer.lora_alpha = float(entry["alpha"])
+        else:
+            if layer.lora_A is None:
+                layer.add_lora(int(entry["lora_A"].shape[1]), entry["alpha"])
+            with torch.no_grad():
+                layer.lora_A.copy_(entry["lora_A"])
+                layer.lora_B.copy_(entry["lora_B"])
+            layer.lora_alpha = float(entry["alpha"])
+        if "bias_delta" in entry:
+            if layer.lora_bias is None:
+                layer.add_bias_delta()
+            with torch.no_grad():
+                layer.lora_bias.copy_(entry["bias_delta"])
     return module

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from torch import nn
 
-from sb3_lorasa.lora import AgentGRU, AgentLinear, agent_layers, narrow_layers
+from sb3_lorasa.lora import AgentGRU, AgentLayerNorm, AgentLinear, agent_layers, narrow_layers
 
 ACTOR_LAYERS = ("fc1", "fc2", "fc3", "gru.input_proj", "gru.hidden_proj", "fc6", "head")
 SHARING_MODES = ("ps", "nps", "mtl", "seps")
@@ -144,14 +144,14 @@ class RecurrentActor(nn.Module):
         (n_trunk, trunk_groups), (n_head, head_groups) = group_tables(sharing, n_agents, clusters)
         self.register_buffer("agent_ids", agent_ids(n_agents, id_width))
         in_size = obs_dim + self.agent_ids.shape[1]
-        self.obs_norm = nn.LayerNorm(in_size)
+        self.obs_norm = AgentLayerNorm(in_size, n_agents)  # nn.LayerNorm, per-agent with --lora-bias
         self.fc1 = layer_init(AgentLinear(in_size, hidden_size, n_agents, n_trunk, trunk_groups))
         self.fc2 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
         self.fc3 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
         self.gru = AgentGRU(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups)
         layer_init(self.gru.input_proj, 1.0)
         layer_init(self.gru.hidden_proj, 1.0)
-        self.gru_norm = nn.LayerNorm(hidden_size)
+        self.gru_norm = AgentLayerNorm(hidden_size, n_agents)
         self.fc6 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
         if discrete:
             self.head = layer_init(AgentLinear(hidden_size, action_dim, n_agents, n_head, head_groups), gain=0.01)
@@ -207,12 +207,12 @@ class RecurrentActor(nn.Module):
         major = not torch.is_grad_enabled() and any(layer.per_agent for layer in (self.fc1, self.fc2, self.fc3))
         if major:
             x, hidden = x.permute(2, 0, 1, 3), hidden.transpose(0, 1)
-        x = self.obs_norm(x)
+        x = self.obs_norm(x, agents, major)
         x = torch.relu(self.fc1(x, agents, major))
         x = torch.relu(self.fc2(x, agents, major))
         x = torch.relu(self.fc3(x, agents, major))
         x, hidden = self.gru(x, hidden, episode_starts, agents, major)
-        x = torch.relu(self.fc6(self.gru_norm(x), agents, major))
+        x = torch.relu(self.fc6(self.gru_norm(x, agents, major), agents, major))
         out, log_std = (self.head(x, agents, major), None) if self.discrete else self.head(x, agents, major)
         if major:  # back to (T, B, N, ...)
             out, hidden = out.permute(1, 2, 0, 3).contiguous(), hidden.transpose(0, 1)
@@ -244,9 +244,12 @@ class Critic(nn.Module):
             nn.ReLU(),
             linear(hidden_size, 1, 1.0),
         )
+        self.lora: nn.Module | None = None  # per-agent adapters in phase 2 with --lora-critic (sb3_lorasa/beyond.py)
 
     def forward(self, state: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
         """state `(..., S)` -> normalised values `(..., n_agents)`, or `(..., len(agents))` for `agents`."""
+        if self.lora is not None:
+            return self.lora(self, state, agents)
         ids = self.agent_ids if agents is None else self.agent_ids[agents]
         state = state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1])
         return self.net(torch.cat([state, ids.expand(*state.shape[:-1], ids.shape[-1])], dim=-1)).squeeze(-1)

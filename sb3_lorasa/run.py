@@ -31,6 +31,13 @@ from stable_baselines3.common.vec_env import VecEnv
 from tqdm import tqdm
 
 import envs
+from sb3_lorasa.beyond import (
+    add_critic_lora,
+    check_options,
+    check_resumed_options,
+    options_record,
+    phase2_actor_optimizer,
+)
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
 from sb3_lorasa.checkpoints import (
     check_compatible,
@@ -43,7 +50,7 @@ from sb3_lorasa.checkpoints import (
 )
 from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.evaluation import evaluate, write_gif
-from sb3_lorasa.lora import count_parameters, load_lora_state_dict, lora_parameters, lora_state_dict
+from sb3_lorasa.lora import count_parameters, load_lora_state_dict, lora_state_dict
 from sb3_lorasa.networks import RecurrentActor, ValueNormalizer
 from sb3_lorasa.provenance import warn_version_changes, write_metadata
 from sb3_lorasa.transfer import check_fits, eval_args, with_own_agent_buffers
@@ -69,6 +76,7 @@ def resumed_flags(args: Any, args_type: type, older_defaults: dict | None = None
         return args, None
     resumed = Checkpoint(*load_checkpoint(args.resume, env_state=True))
     saved = args_type(**{**(older_defaults or {}), **resumed.backbone["args"]})
+    check_resumed_options(args, saved, f"--resume {args.resume}")
     args = replace(
         saved,
         resume=args.resume,
@@ -221,11 +229,13 @@ def save_training_state(
     evals: list,
     envs_now: tuple[VecEnv, dict, np.ndarray, torch.Tensor, deque, deque],
     extra_rngs: dict[str, np.random.Generator] | None = None,
+    switch_iteration: int | None = None,
 ) -> Path:
     """A checkpoint of everything `restore_training_state` reads back: the flags, provenance and
-    architecture, the actor without its adapters (those go to adapters.pt in phase 2), the critic,
-    value normaliser, both optimisers, the counters, the global RNG states and a script's own
-    generators (`extra_rngs`), and the envs as `start_envs` returns them, where they can be pickled."""
+    architecture, the actor without its adapters (those go to adapters.pt in phase 2), the critic
+    (with its adapters under --lora-critic), value normaliser, both optimisers, the counters (and
+    the iteration phase 2 started at), the global RNG states and a script's own generators
+    (`extra_rngs`), and the envs as `start_envs` returns them, where they can be pickled."""
     backbone = {
         "algo": algo,
         "args": asdict(args),
@@ -239,6 +249,7 @@ def save_training_state(
         "phase": phase,
         "global_step": step,
         "iteration": iteration,
+        "switch_iteration": switch_iteration,
         "evals": evals,
         "rng": rng_state(),
         **{name: rng.bit_generator.state for name, rng in (extra_rngs or {}).items()},
@@ -248,6 +259,7 @@ def save_training_state(
             "layers": list(args.lora_layers),
             "init": args.lora_init,
             "full_rank": args.lora_full_rank,
+            **options_record(args),
         },
     }
     vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins = envs_now
@@ -275,18 +287,21 @@ def restore_training_state(
     actor_optimizer: torch.optim.Optimizer,
     critic_optimizer: torch.optim.Optimizer,
     extra_rngs: dict[str, np.random.Generator] | None = None,
-) -> tuple[torch.optim.Optimizer, int, int, int, list]:
+) -> tuple[torch.optim.Optimizer, int, int, int, list, int | None]:
     """Load what `save_training_state` wrote into this run's networks, optimisers and RNGs, after
-    checking that it fits (`arch`). A phase-2 checkpoint's adapters are added first, which freezes
-    the backbone and gives the actor a new optimiser over them. Returns `(actor optimiser, phase,
-    global step, iteration, evals)`."""
+    checking that it fits (`arch`, and the phase-2 options of sb3_lorasa/beyond.py). A phase-2
+    checkpoint's adapters are added first, as at the switch: that freezes the backbone, gives the
+    actor its phase-2 optimiser and the critic its adapters. Returns `(actor optimiser, phase,
+    global step, iteration, evals, the iteration phase 2 started at or None)`."""
     backbone, adapters = resumed.backbone, resumed.adapters
     what = f"--resume {args.resume}"
     check_compatible(backbone["arch"], arch, what)
     warn_version_changes(backbone.get("metadata"), metadata, what)
     if adapters:
+        check_options(backbone.get("lora", {}), args, what)
         load_lora_state_dict(actor, adapters)
-        actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
+        actor_optimizer = phase2_actor_optimizer(actor, actor_optimizer, args)
+        add_critic_lora(critic, critic_optimizer, args)
     load_backbone(actor, backbone["actor"], what)
     critic.load_state_dict(backbone["critic"])
     value_norm.load_state_dict(backbone["value_norm"])
@@ -296,7 +311,8 @@ def restore_training_state(
     for name, rng in (extra_rngs or {}).items():
         rng.bit_generator.state = backbone[name]
     evals = [tuple(e) for e in backbone.get("evals", [])]
-    return actor_optimizer, backbone["phase"], backbone["global_step"], backbone["iteration"], evals
+    phase, step, iteration = backbone["phase"], backbone["global_step"], backbone["iteration"]
+    return actor_optimizer, phase, step, iteration, evals, backbone.get("switch_iteration")
 
 
 # ---- Logs of each iteration ------------------------------------------------------------------------------
