@@ -7,6 +7,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
     python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
+    python benchmarks/reproduce.py --grid beyond --workers 2      # docs/phase2.md's options: 3.8 h from scratch
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
@@ -123,9 +124,21 @@ def phase2_flags(options: dict[str, str]) -> tuple[str, ...]:
     return tuple(x for item in flags.items() for x in item)
 
 
+# Beyond the paper (docs/phase2.md): each option of sb3_lorasa/beyond.py on top of the authors' phase 2
+# (the `lora-authors` row, today's default, so the phase-2 grids' finished cells are reused). K = 10 is a
+# first guess, not tuned: 35 blocks of the 700k-step MaMuJoCo phase 2, 26 of 3s5z's 210k.
+BEYOND_OPTIONS = {
+    "lora-alternate": ("--alternate", "10"),
+    "lora-bias": ("--lora-bias",),
+    "lora-critic-frozen": ("--lora-critic", "frozen"),
+    "lora-critic-trained": ("--lora-critic", "trained"),
+}
+
 ALL_METHODS: dict[str, Method] = {
     **METHODS,
     **{name: Method(phase2_flags(options), base="ps") for name, options in PHASE2_OPTIONS.items()},
+    **{name: Method(phase2_flags(PHASE2_OPTIONS["lora-authors"]) + flags, base="ps")
+       for name, flags in BEYOND_OPTIONS.items()},
     **{name: Method(("--rank", str(r)), base="ps") for r, name in RANKS.items() if name != "ps+lora"},
     **{name: Method(("--rank", "8"), base="ps", switch=s) for s, name in SWITCHES.items()},
     **{name: Method(("--rank", "8", "--lora-layers", *layers), base="ps") for name, layers in LAYER_FLAGS.items()},
@@ -174,6 +187,9 @@ GRIDS = {
                    {"halfcheetah2x3": 1_000_000, "walker3x2": 1_000_000}),
     "phase2-combat": Grid(["3s5z"], ["ps", "lora-today", "lora-authors-init", "lora-ps-lr", "lora-authors"],
                           [1, 2, 3], {"3s5z": 300_000}),
+    # Beyond the paper: the phase-2 ablation's protocol and PS checkpoints, PS+LoRA and each option on top.
+    "beyond": Grid(["halfcheetah2x3", "walker3x2", "3s5z"], ["ps", "lora-authors", *BEYOND_OPTIONS], [1, 2, 3],
+                   {"halfcheetah2x3": 1_000_000, "walker3x2": 1_000_000, "3s5z": 300_000}),
     # The decisive experiment: a budget where PS has slowed down, the paper's switch rule and a fixed one.
     "decisive": Grid(["halfcheetah2x3", "3s5z"], ["ps", "ps+lora@0.3", "ps+lora@auto"], [1, 2, 3, 4, 5],
                      {"halfcheetah2x3": 3_000_000, "3s5z": 1_000_000}),
