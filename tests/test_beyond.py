@@ -365,6 +365,7 @@ def test_resume_with_options_equals_straight_run(tmp_path, script, env, extra):
     assert a["global_step"] == b["global_step"] == 1600 and a["switch_iteration"] == b["switch_iteration"] == 2
     assert a["lora"]["bias"] and a["lora"]["critic"] == extra["lora_critic"]
     assert any(k.startswith("lora.layers.") for k in a["critic"])
+    assert ("lora.layers.5.lora_delta" in a["critic"]) == (env == "walker3x2")  # --lora-full-rank narrow there
     assert {"obs_norm", "gru_norm"} <= set(a_adapters) and "bias_delta" in a_adapters["fc1"]
     for part in ("actor", "critic"):
         assert a[part].keys() == b[part].keys()
