@@ -81,7 +81,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file from a source checkout
 
@@ -99,6 +99,7 @@ from sb3_lorasa.errors import ConfigError, NonFiniteLoss
 from sb3_lorasa.evaluation import evaluate
 from sb3_lorasa.lora import add_lora, lora_parameters
 from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
+from sb3_lorasa.presets import apply_preset, describe, preset_cli
 from sb3_lorasa.provenance import run_metadata, warn_version_changes
 from sb3_lorasa.run import (
     architecture,
@@ -132,6 +133,11 @@ class Args:
     """env name (default walker3x2; with --eval-only, the checkpoint's): a MaMuJoCo scenario (halfcheetah2x3,
     ant4x2, walker3x2, humanoid9|8), a combat map (3m, 8m, 2s3z, 3s5z, 1c3s5z, 3s5z_vs_3s6z, MMM, MMM2),
     mamujoco:<Scenario>-<conf>, or package.module:factory"""
+    preset: Literal["paper"] | None = None
+    """paper: the paper's appendix tables for --env (its MaMuJoCo scenarios and SMAC maps), this script and
+    --sharing, in both phases, 12M steps (sb3_lorasa/presets.py; the values: docs/flags.md); with --sharing
+    ps / seps the run is PS+LoRA / SePS+LoRA at the table's rank and switch step, --rank 0 the baseline.
+    Flags you give win; `--preset paper --env MMM2 --help` shows the preset's values as the defaults"""
     seed: int = 1
     """seed of the run (torch, numpy, python and the envs)"""
     total_timesteps: int | None = None
@@ -163,8 +169,8 @@ class Args:
     (default: agent MaMuJoCo, ppo combat)"""
     ent_coef: float | None = None
     """entropy bonus (default: 0 MaMuJoCo, 0.01 combat)"""
-    value_clip: float = 0.2
-    """value clipping range (normalised values)"""
+    value_clip: float | Literal["clip-coef"] = 0.2
+    """value clipping range (normalised values); clip-coef: the surrogate's clip of the phase (the authors' code)"""
     huber_delta: float = 10.0
     """Huber loss delta of the value loss"""
     max_grad_norm: float = 10.0
@@ -189,6 +195,15 @@ class Args:
     """adapter scale alpha (scaling = alpha / rank; default: alpha = rank)"""
     lora_learning_rate: float | None = 3e-4
     """Adam learning rate of the adapters in phase 2 (None: the PS learning rate, as the authors' code)"""
+    lora_critic_learning_rate: float | None = None
+    """Adam learning rate of the critic in phase 2 (default None: --learning-rate; the paper's PS+LoRA tables
+    give 3e-4 on SMAC maps, where PS uses 5e-4)"""
+    lora_clip_coef: float | None = None
+    """surrogate clipping coefficient in phase 2 (default None: --clip-coef)"""
+    lora_ent_coef: float | None = None
+    """entropy bonus in phase 2 (default None: --ent-coef)"""
+    lora_update_epochs: int | None = None
+    """epochs per update in phase 2 (default None: --update-epochs)"""
     lora_init: Literal["peft", "authors"] = "peft"
     """adapter init, both B A = 0: peft: A ~ U(+-1/sqrt(in)), B = 0 (loralib / PEFT); authors: A = 0,
     B ~ U(+-1/sqrt(rank)) (the paper's code)"""
@@ -264,6 +279,8 @@ class Args:
     """where run folders go"""
     run_name: str | None = None
     """run folder name (default: <env>__<algo>__<method>__<seed>__<time>)"""
+    preset_values: tyro.conf.Suppress[dict[str, Any] | None] = None
+    """not a flag: what --preset set (the fields no flag gave), filled in when the preset is applied"""
 
 
 MAMUJOCO_DEFAULTS = dict(
@@ -320,6 +337,9 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         args = replace(args, lora_alpha=float(max(args.rank, 1)))
     if args.lora_learning_rate is None:
         args = replace(args, lora_learning_rate=args.learning_rate)
+    phase2 = dict(lora_critic_learning_rate=args.learning_rate, lora_clip_coef=args.clip_coef,
+                  lora_ent_coef=args.ent_coef, lora_update_epochs=args.update_epochs)  # [9] phase 1's by default
+    args = replace(args, **{k: v for k, v in phase2.items() if getattr(args, k) is None})
     if args.others_clip is None:
         args = replace(args, others_clip=args.clip_coef / 2)
     checks = [
@@ -332,9 +352,11 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         (args.eval_interval >= 0, f"--eval-interval must be >= 0, got {args.eval_interval}"),
         (args.eval_episodes > 0, f"--eval-episodes must be > 0, got {args.eval_episodes}"),
         (
-            args.value_clip > 0 and args.huber_delta > 0 and args.max_grad_norm > 0,
+            (args.value_clip == "clip-coef" or args.value_clip > 0) and args.huber_delta > 0 and args.max_grad_norm > 0,
             "--value-clip, --huber-delta and --max-grad-norm must be > 0",
         ),
+        (0 < args.lora_clip_coef < 1, f"--lora-clip-coef must lie in (0, 1), got {args.lora_clip_coef}"),
+        (args.lora_update_epochs > 0, f"--lora-update-epochs must be > 0, got {args.lora_update_epochs}"),
         (
             args.chunk_len > 0 and args.num_steps % args.chunk_len == 0,
             f"--num-steps ({args.num_steps}) must be a positive multiple of --chunk-len ({args.chunk_len})",
@@ -345,15 +367,16 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         ),
         (args.update_epochs > 0, f"--update-epochs must be > 0, got {args.update_epochs}"),
         (
-            args.learning_rate > 0 and args.lora_learning_rate > 0,
-            "--learning-rate and --lora-learning-rate must be > 0",
+            args.learning_rate > 0 and args.lora_learning_rate > 0 and args.lora_critic_learning_rate > 0,
+            "--learning-rate, --lora-learning-rate and --lora-critic-learning-rate must be > 0",
         ),
         (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1, "--gamma and --gae-lambda must lie in [0, 1]"),
         (0 < args.clip_coef < 1 and 0 < args.others_clip < 1, "--clip-coef and --others-clip must lie in (0, 1)"),
         (args.agent_order in ("semi-greedy", "random", "cyclic"), f"--agent-order: unknown {args.agent_order!r}"),
         (args.loop_order in ("agent", "ppo"), f"--loop-order must be agent or ppo, got {args.loop_order!r}"),
         (
-            args.rank == 0 or args.switch_step == "auto" or 0 <= args.switch_step < args.total_timesteps,
+            args.rank == 0 or args.pretrained or args.switch_step == "auto"  # --pretrained: phase 2 at once
+            or 0 <= args.switch_step < args.total_timesteps,
             f"--switch-step ({args.switch_step}) must lie in [0, --total-timesteps ({args.total_timesteps}))",
         ),
         (
@@ -530,8 +553,11 @@ def main(args: Args) -> Path:
     args, resumed = resumed_flags(args, Args)  # [11]
     if args.env is None:
         args = replace(args, env=DEFAULT_ENV)
+    args = apply_preset(args, ALGO)  # --preset: the paper's tables; fields you set win (sb3_lorasa/presets.py)
     eval_env, spec, options = open_env(args.env, args.max_allies, args.max_enemies)
     args = resolve_args(args, spec.discrete)
+    if args.preset:
+        print(describe(args, ALGO), flush=True)
     check_id_width(args.agent_id_width, spec.n_agents)
     device = seed_everything(args)
     order_rng = np.random.default_rng(args.seed)  # [13] the agent order's own stream, saved in checkpoints
@@ -561,6 +587,8 @@ def main(args: Args) -> Path:
             add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank)
             after = actor(probe_obs[None], probe_hidden, starts)
         actor_optimizer = torch.optim.Adam(lora_parameters(actor), lr=args.lora_learning_rate, eps=1e-5)
+        for group in critic_optimizer.param_groups:  # the critic carries on, at phase 2's rate
+            group["lr"] = args.lora_critic_learning_rate
         phase = 2
         return max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True) if a is not None)
 
@@ -666,7 +694,12 @@ def main(args: Args) -> Path:
             stats = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "correction")}
             agent_entropy = {i: [] for i in range(N)}  # a collapse of one agent's exploration shows here
             actor_params = [p for p in actor.parameters() if p.requires_grad]
-            for position, agent, starts_turn in update_schedule(order, args.update_epochs, args.loop_order):
+            epochs, phase_clip, ent_coef = (  # [9] phase 2 has its own (the paper's PS+LoRA tables)
+                (args.lora_update_epochs, args.lora_clip_coef, args.lora_ent_coef) if phase == 2
+                else (args.update_epochs, args.clip_coef, args.ent_coef)
+            )
+            value_clip = phase_clip if args.value_clip == "clip-coef" else args.value_clip
+            for position, agent, starts_turn in update_schedule(order, epochs, args.loop_order):
                 if starts_turn:
                     preceding = updated & (np.arange(N) != agent)
                     updated[agent] = True
@@ -695,7 +728,7 @@ def main(args: Args) -> Path:
                     correction = torch.as_tensor(
                         to_chunks(preceding_correction(ratio_product, args.others_clip), args.chunk_len), device=device
                     )
-                    clip = agent_clip(args.clip_coef, position, N)  # [15]
+                    clip = agent_clip(phase_clip, position, N)  # [15]
                 for mb in buffer.recurrent_chunks(
                     args.chunk_len, args.num_minibatches, advantages=turn_advantages, device=device, agents=[agent]
                 ):  # [7] [13] this agent's column only: agents do not interact in the actor or the critic
@@ -710,13 +743,13 @@ def main(args: Args) -> Path:
                     surrogate = a2po_surrogate(ratio, mb_correction, mb.advantages, clip)  # [8] [14]
                     policy_loss = -masked_mean(surrogate, mask)  # [6] this agent's alive steps only
                     entropy_mean = masked_mean(entropy, mask)
-                    actor_loss = policy_loss - args.ent_coef * entropy_mean
+                    actor_loss = policy_loss - ent_coef * entropy_mean
                     # The critic fits this agent's returns in its turn: over a whole update every sample trains it
                     # --update-epochs times, as in MAPPO, and the same minibatches serve both losses.
                     new_values = critic(mb.states, mb.agents)
                     value_loss = masked_mean(
                         clipped_value_loss(new_values, mb.old_values_norm, value_norm.normalize(mb.returns),
-                                           args.value_clip, args.huber_delta),
+                                           value_clip, args.huber_delta),
                         mask,
                     )
                     if not (torch.isfinite(actor_loss) and torch.isfinite(value_loss)):
@@ -747,6 +780,8 @@ def main(args: Args) -> Path:
                 logger.record("charts/episodic_return", float(np.mean(finished_returns)))
             if finished_wins:
                 logger.record("charts/win_rate", float(np.mean(finished_wins)))
+            logger.record("charts/clip_coef", phase_clip)
+            logger.record("charts/ent_coef", ent_coef)
             logger.record("charts/SPS", int(T * E / (time.perf_counter() - iteration_start)))
             logger.record("time/rollout_s", rollout_s)
             logger.record("time/update_s", update_s)
@@ -768,4 +803,4 @@ def main(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    run_cli(main, tyro.cli(Args), one_line=(NonFiniteLoss,))
+    run_cli(main, preset_cli(Args, ALGO, DEFAULT_ENV), one_line=(NonFiniteLoss,))
