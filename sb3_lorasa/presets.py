@@ -43,11 +43,12 @@ BUDGET = 12_000_000
 BUDGET_SOURCE = "the paper's Evaluation Metrics section"
 
 TABLES: dict[str, dict[str, Any]] = {
-    # Global hyperparameters (gain and optim eps are fixed in the code: the head's orthogonal init and
-    # every Adam; no flag sets them).
+    # Global hyperparameters. No flag sets the network's shape (fc1, then 2 MLP layers, the GRU, 1 layer
+    # after it), the head's init gain or Adam's eps: the code fixes them (tests/test_presets.py checks).
     "tab:global_hyperparams": {
-        "gamma": 0.99, "gain": 0.01, "optim eps": 1e-5, "chunk length": 10, "max grad norm": 10.0,
-        "hidden layer dim": 64, "num mini-batch": 1,
+        "gamma": 0.99, "gain": 0.01, "activation": "ReLU", "optimizer": "Adam", "optim eps": 1e-5,
+        "MLP hidden layer": 2, "hidden layer after RNN": 1, "actor network": "RNN", "chunk length": 10,
+        "max grad norm": 10.0, "hidden layer dim": 64, "num mini-batch": 1,
     },
     # Per scenario: (env steps per update ("episode length"), eval episodes, rollout threads, GAE lambda).
     "tab:mujoco_common_hyperparams": {
