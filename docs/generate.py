@@ -26,12 +26,15 @@ import types
 import typing
 from pathlib import Path
 
+import tyro
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {"mappo": "algos/mappo_lora.py", "a2po": "algos/a2po_lora.py"}
 FAMILIES = {"MAMUJOCO_DEFAULTS": "MaMuJoCo", "COMBAT_DEFAULTS": "combat maps"}
 GENERATED_DIR = "docs/generated"
 COMMAND = "python docs/generate.py"
 ITEM = re.compile(r"^\s*(\[\d+\]|-)\s+(.*)$")  # a docstring list item: " [3] text" or " - text"
+SUPPRESS = typing.get_args(tyro.conf.Suppress[int])[1]  # the marker of an `Args` field that is not a flag
 SECTION = re.compile(r"#\s*-{2,}\s*(.*?)\s*-*")  # a comment "# ---- PPO [8] ----" in `Args`: a section of flags
 
 
@@ -113,11 +116,19 @@ def row(*cells: str) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def suppressed(module: types.ModuleType) -> set[str]:
+    """The `Args` fields that are not flags (`tyro.conf.Suppress`)."""
+    hints = typing.get_type_hints(module.Args, include_extras=True)
+    return {name for name, tp in hints.items() if SUPPRESS in typing.get_args(tp)[1:]}
+
+
 def flag_table(module: types.ModuleType, rel: str, per_env: set[str]) -> list[str]:
     helps, sections, hints = field_help(rel), field_sections(rel), typing.get_type_hints(module.Args)
     lines = [row("flag", "type", "default", "help"), row("---", "---", "---", "---")]
     for field in dataclasses.fields(module.Args):
         name, tp = field.name, hints[field.name]
+        if name in suppressed(module):
+            continue
         if name in sections:
             lines.append(row(f"**{md(sections[name], table=True)}**", "", "", ""))
         names = f"`{flag(name)}`" + (f" / `--no-{flag(name)[2:]}`" if tp is bool else "")
@@ -149,6 +160,44 @@ def env_tables(module: types.ModuleType) -> list[str]:
     return lines
 
 
+def preset_tables(algo: str) -> list[str]:
+    """What `--preset paper` sets with this script: the flags alike everywhere in one line, then a row per
+    env for `--sharing ps` (and for the other sharings where their phase 1 differs), and the sources."""
+    from sb3_lorasa import presets
+
+    def shown(value) -> str:
+        return code(num(value) if isinstance(value, float) else value)
+
+    columns = {(env, sharing): presets.paper_flags(algo, env, sharing)
+               for env in presets.MAMUJOCO + presets.SMAC for sharing in ("ps", "nps")}
+    names = list(dict.fromkeys(name for flags in columns.values() for name in flags))
+    alike = [n for n in names if len({flags[n][0] for flags in columns.values() if n in flags}) == 1
+             and all(n in flags for flags in columns.values())]
+    varying = [n for n in names if n not in alike]
+    rows = []
+    for (env, sharing), flags in columns.items():
+        phase1 = {n: flags[n][0] for n in varying if n in columns[env, "nps"]}
+        if sharing == "ps" or phase1 != {n: columns[env, "ps"][n][0] for n in phase1}:
+            label = "ps" if sharing == "ps" else "nps, mtl, seps"
+            rows.append(row(f"`{md(env, table=True)}`", label,
+                            *(shown(flags[n][0]) if n in flags else "" for n in varying)))
+    sources: dict[str, list[str]] = {}
+    for flags in columns.values():
+        for name, (_, source) in flags.items():
+            if f"`{flag(name)}`" not in sources.setdefault(source, []):
+                sources[source].append(f"`{flag(name)}`")
+    return [
+        "`--preset paper` with this script (sb3_lorasa/presets.py) sets, on every env: "
+        + ", ".join(f"`{flag(n)} {columns['walker3x2', 'ps'][n][0]}`" for n in alike) + ". Per env, for "
+        "`--sharing ps` (PS+LoRA; PS with `--rank 0`), and for the other sharings where their phase 1 differs "
+        "(they get no `--rank` or phase-2 values; SePS+LoRA gets its own column of the rank table); a blank "
+        "leaves the flag to the script. Given flags win.", "",
+        row("env", "sharing", *(f"`{flag(n)}`" for n in varying)), row("---", "---", *["---:"] * len(varying)),
+        *rows, "", "Where each value comes from (the paper's table labels, or the authors' file where the tables "
+        "are silent):", "", *(f"- {md(source)}: {', '.join(items)}" for source, items in sources.items()),
+    ]
+
+
 def flags_page(modules: dict[str, types.ModuleType]) -> str:
     lines = [
         "# Flag reference",
@@ -169,6 +218,7 @@ def flags_page(modules: dict[str, types.ModuleType]) -> str:
         per_env = {k for name in FAMILIES for k in getattr(module, name, {})}
         per_env |= {k for overrides in getattr(module, "ENV_DEFAULTS", {}).values() for k in overrides}
         lines += [f"## `{rel}`", "", *flag_table(module, rel, per_env), "", *env_tables(module), ""]
+        lines += [f"### `--preset paper` in `{rel}`", "", *preset_tables(algo), ""]
         layers.setdefault(tuple(module.ACTOR_LAYERS), []).append(f"`{rel}`")
     lines += ["## Adapter layers", ""]
     for names, users in layers.items():
