@@ -33,6 +33,8 @@ from _scripts import load_script  # noqa: E402  (the scripts are files, not an i
 
 import envs  # noqa: E402  (after the path set-up, for a source checkout)
 from sb3_lorasa.checkpoints import find_checkpoint  # noqa: E402
+from sb3_lorasa.presets import BUDGET as PAPER_BUDGET  # noqa: E402
+from sb3_lorasa.presets import paper_flags  # noqa: E402
 from sb3_lorasa.switch import AUTO_SWITCH  # noqa: E402
 
 
@@ -44,11 +46,14 @@ class Method:
     base: str | None = None
     """the method whose run this one starts from at the switch, when that method is in the grid"""
     switch: float | str | None = None
-    """fraction of the budget, "auto", or None for the scripts' default switch step"""
+    """fraction of the budget, "auto", "paper" (the paper's switch step for the env, as a fraction of its
+    12M-step budget: sb3_lorasa/presets.py), or None for the scripts' default switch step"""
+    budget: float = 1.0
+    """fraction of the grid's budget that this method's runs train for (below 1: a pilot)"""
 
 
 METHODS = {
-    "ps": Method(),
+    "ps": Method(("--rank", "0")),  # spelled out: `--preset paper` gives ps the paper's rank (PS+LoRA)
     "ps+lora": Method(("--rank", "8"), base="ps"),
     "nps": Method(("--sharing", "nps")),
     "mtl": Method(("--sharing", "mtl")),
@@ -120,13 +125,14 @@ class Cell:
         methods: dict[str, Method] = METHODS,
         eval_interval: int | None = None,
     ) -> None:
-        self.algo, self.env, self.method, self.seed, self.budget = algo, env, method, seed, budget
+        self.algo, self.env, self.method, self.seed = algo, env, method, seed
+        self.budget = round(budget * methods[method].budget)
         self.eval_interval = eval_interval
         self.flags = list(methods[method].flags)
-        self.path = run_dir(runs_dir, algo, env, method, seed, budget)
+        self.path = run_dir(runs_dir, algo, env, method, seed, self.budget)
         base = methods[method].base
         paired = base is not None and base in grid_methods
-        self.base = run_dir(runs_dir, algo, env, base, seed, budget) if paired else None
+        self.base = run_dir(runs_dir, algo, env, base, seed, round(budget * methods[base].budget)) if paired else None
         self.switch = self.switch_target(methods[method].switch)
         targets = {self.switch_target(methods[m].switch) for m in grid_methods if methods[m].base == method}
         self.keeps = sorted(t for t in targets if t != "auto") + (["auto"] if "auto" in targets else [])
@@ -141,6 +147,9 @@ class Cell:
         paired curves share their eval steps."""
         if switch is None:
             return load_script(f"{self.algo}_lora").default_switch_step(self.env, self.budget)
+        if switch == "paper":
+            sharing = self.flags[self.flags.index("--sharing") + 1] if "--sharing" in self.flags else "ps"
+            switch = paper_flags(self.algo, self.env, sharing)["switch_step"][0] / PAPER_BUDGET
         if switch == "auto":
             return "auto"
         if self.eval_interval:

@@ -8,6 +8,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
     python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
+    python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (see Sizing)
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
     python benchmarks/reproduce.py --grid main --reuse docs/benchmarks/main   # only the cells not yet published
@@ -129,6 +130,7 @@ ALL_METHODS: dict[str, Method] = {
     **{name: Method(("--rank", str(r)), base="ps") for r, name in RANKS.items() if name != "ps+lora"},
     **{name: Method(("--rank", "8"), base="ps", switch=s) for s, name in SWITCHES.items()},
     **{name: Method(("--rank", "8", "--lora-layers", *layers), base="ps") for name, layers in LAYER_FLAGS.items()},
+    "ps-pilot": Method(("--rank", "0"), budget=0.25),  # a quarter of the budget, to see that PS learns at all
 }
 ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS, "phase2": PHASE2}
 EVALS_PER_RUN = 20
@@ -153,6 +155,9 @@ class Grid:
     policy_episodes: int = 5  # episodes for the policy figures' distances
     inference_rounds: int = 3  # rounds that time each actor for the inference figure
     paired: bool = True  # False: a LoRA method runs as one script run, not from its base run's checkpoint
+    method_seeds: dict[str, list[int]] = field(default_factory=dict)  # a method's own seeds (else `seeds`)
+    env_methods: dict[str, list[str]] = field(default_factory=dict)  # an env's own methods (else `methods`)
+    switch: str | None = None  # "paper": LoRA methods without a switch of their own switch at the paper's step
 
 
 GRIDS = {
@@ -177,6 +182,14 @@ GRIDS = {
     # The decisive experiment: a budget where PS has slowed down, the paper's switch rule and a fixed one.
     "decisive": Grid(["halfcheetah2x3", "3s5z"], ["ps", "ps+lora@0.3", "ps+lora@auto"], [1, 2, 3, 4, 5],
                      {"halfcheetah2x3": 3_000_000, "3s5z": 1_000_000}),
+    # The paper's own settings at its budget (issue 37): MAPPO with `--preset paper`, 12M steps, switched
+    # where the paper switches (walker3x2 at 2M, MMM2 at 7M), an eval every 200k (the preset's on
+    # MaMuJoCo; 160k on SMAC maps), NPS on 3 seeds, and a 3M PS pilot on MMM2 to see that PS learns it.
+    "paper": Grid(["walker3x2", "MMM2"], ["ps", "ps+lora", "nps", "ps-pilot"], [1, 2, 3, 4, 5],
+                  {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
+                  method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]},
+                  env_methods={"walker3x2": ["ps", "ps+lora", "nps"], "MMM2": ["ps-pilot", "ps", "ps+lora"]},
+                  switch="paper"),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
                   evals_per_run=2, eval_episodes=1, reps=2000, policy_episodes=1, inference_rounds=1),
@@ -192,8 +205,11 @@ class GridCell(Cell):
     def __init__(self, runs_dir: Path, g: Grid, algo: str, env: str, method: str, seed: int) -> None:
         budget = g.budgets[env]
         methods = ALL_METHODS if g.paired else {name: replace(m, base=None) for name, m in ALL_METHODS.items()}
-        super().__init__(runs_dir, algo, env, method, seed, budget, g.methods, methods,
-                         eval_interval=max(budget // g.evals_per_run, 1))
+        if g.switch:
+            methods = {name: replace(m, switch=g.switch) if m.base and m.switch is None else m
+                       for name, m in methods.items()}
+        super().__init__(runs_dir, algo, env, method, seed, budget, g.env_methods.get(env, g.methods), methods,
+                         eval_interval=max(budget // g.evals_per_run, 1))  # a pilot keeps the full runs' evals
         episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
         self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
         self.runs_dir, self.grid = runs_dir, g
@@ -209,7 +225,8 @@ class GridCell(Cell):
 
 def grid_cells(runs_dir: Path, g: Grid) -> list[GridCell]:
     n_agents = {env: len(envs.make_env(env).possible_agents) for env in g.envs}
-    return [GridCell(runs_dir, g, a, e, m, s) for a in g.algos for e in g.envs for m in g.methods for s in g.seeds
+    return [GridCell(runs_dir, g, a, e, m, s) for a in g.algos for e in g.envs for m in g.env_methods.get(e, g.methods)
+            for s in g.method_seeds.get(m, g.seeds)
             if not (m.startswith("seps") and n_agents[e] < 3)]  # SePS clusters need >= 3 agents
 
 
@@ -536,6 +553,8 @@ def main() -> None:
         parser.error("give --grid, or --envs and --methods")
     g.envs, g.methods = opts.envs or g.envs, opts.methods or g.methods
     g.seeds, g.algos = opts.seeds or g.seeds, opts.algos or g.algos
+    g.env_methods = {env: [m for m in ms if m in g.methods] for env, ms in g.env_methods.items()}
+    g.method_seeds = {} if opts.seeds else g.method_seeds  # --seeds gives every method those seeds
     g.evals_per_run, g.eval_episodes = opts.evals_per_run or g.evals_per_run, opts.eval_episodes or g.eval_episodes
     g.flags = [*g.flags, *shlex.split(opts.extra_flags)]
     g.budgets = {env: opts.total_timesteps or g.budgets.get(env) or DEFAULT_BUDGET[envs.is_mamujoco(env)]

@@ -262,3 +262,30 @@ def test_report_check_finds_a_stale_table(smoke_grid, tmp_path):
     assert len(stale) == 1 and "claims.md is stale" in stale[0] and "--grid smoke --plots-only" in stale[0]
     report.write_tables(folder)
     assert (folder / "claims.md").read_text() == text and report.stale_tables(tmp_path) == []
+
+
+def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
+    """The paper grid: its own methods per env, NPS on 3 seeds, a quarter-budget PS pilot on one seed
+    that pairs with nothing, and PS+LoRA from the PS run's checkpoint at the paper's switch step."""
+    g = reproduce.Grid(**reproduce.GRIDS["paper"].__dict__)
+    cells = {(c.env, c.method, c.seed): c for c in reproduce.grid_cells(tmp_path, g)}
+    assert sorted({(env, method) for env, method, _ in cells}) == [
+        ("MMM2", "ps"), ("MMM2", "ps+lora"), ("MMM2", "ps-pilot"),
+        ("walker3x2", "nps"), ("walker3x2", "ps"), ("walker3x2", "ps+lora")]
+    assert sorted(s for env, m, s in cells if m == "nps") == [1, 2, 3]
+    assert [s for env, m, s in cells if m == "ps-pilot"] == [1] and len(cells) == 24
+    pilot = cells["MMM2", "ps-pilot", 1]
+    assert (pilot.budget, pilot.eval_interval, pilot.keeps, pilot.base) == (3_000_000, 200_000, [], None)
+    assert pilot.path.name == "MMM2__mappo__ps-pilot__1__3000k"
+    for env, step in (("walker3x2", 2_000_000), ("MMM2", 7_000_000)):
+        base, lora = cells[env, "ps", 2], cells[env, "ps+lora", 2]
+        assert base.keeps == [step] and (lora.switch, lora.base) == (step, base.path)
+        first, keep, rest = grid.commands(base, tmp_path, base.extra)
+        episodes = "10" if env == "walker3x2" else "32"
+        assert first[-8:] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset", "paper",
+                              "--total-timesteps", str(step)]
+        assert first[first.index("--rank") + 1] == "0" and keep == grid.KEEP_SWITCH  # PS, not the preset's rank
+        assert rest[rest.index("--total-timesteps") + 1] == "12000000"
+    # a smaller budget scales the paper's switch with it, to an eval step
+    g.budgets = {"walker3x2": 1_200_000, "MMM2": 1_200_000}
+    assert reproduce.GridCell(tmp_path, g, "mappo", "walker3x2", "ps+lora", 1).switch == 200_000
