@@ -63,7 +63,8 @@ Implementation details (the numbers mark the code below):
      logged and saved in the checkpoint, and resumed / pretrained runs reuse them.
 
 Where the MaMuJoCo path still differs from the paper's code (ZBN111/ICML2025_LoRASA, its MuJoCo
-configs), on purpose or untested; none of these was changed without a measurement:
+configs), on purpose or untested; none of these was changed without a measurement. `--preset paper`
+(sb3_lorasa/presets.py) closes the first three; the others hold under it too:
  - PPO ratio: one ratio per agent from the log-prob summed over action dims (PPO, CleanRL, SB3);
    theirs clips a ratio per action dim and sums the clipped terms, which allows larger steps
    (`--ratio per-dim`, in both phases; measured in phase 2 only, docs/phase2.md).
@@ -72,6 +73,10 @@ configs), on purpose or untested; none of these was changed without a measuremen
    HalfCheetah / Walker / Ant), and 4 minibatches per epoch where they use 1 (measured:
    docs/results.md). That is far more updates per env step than theirs, which a 1M-step budget
    needs: they train for 12M.
+ - Value clip: `--value-clip` 0.2 in both phases; theirs clips the value with the PPO clip of the
+   run, which the paper's PS+LoRA tables set to 0.05 on MMM2 and 3s5z_vs_3s6z (`--value-clip
+   clip-coef`, with phase 2's own `--lora-clip-coef`, `--lora-ent-coef`, `--lora-update-epochs`
+   and `--lora-critic-learning-rate`).
  - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer); an
    MLP critic (theirs recurrent, like the actor).
  - Observations: gymnasium-robotics' defaults, whose local observations include the root's
@@ -81,7 +86,8 @@ configs), on purpose or untested; none of these was changed without a measuremen
    gamma * V(final state) (theirs zero the advantage of the truncated step).
  - Phase 2 trains all adapters with one Adam optimiser and carries the critic, its optimiser and
    the value normaliser over from phase 1 (theirs restart them in a new run). Its learning rate is
-   the PS rate, as theirs (`--lora-learning-rate`).
+   the PS rate, as theirs (`--lora-learning-rate`); at the switch the critic moves to
+   `--lora-critic-learning-rate` (default: the PS rate).
 """
 
 from __future__ import annotations
