@@ -9,6 +9,10 @@ wrap the vec env's `step_wait` and the actor's and critic's `forward`, so the ro
 the env, the actor, the critic and the rest of the loop (sampling, conversions, the buffer, GAE), and
 the update into the networks' forward passes and the rest (losses, backward, Adam). The script's own
 `time/rollout_s` and `time/update_s` are the totals; the first iteration (warm-up) is left out.
+
+A second table sets the update against the machine: its multiply-adds (each layer's weight size per
+agent-step, the critic's first layer once per state; the backward counted as twice the forward) per
+second of `time/update_s`, next to the rate of one matmul of the update's own size on this core.
 """
 
 from __future__ import annotations
@@ -33,8 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _scripts import load_script  # noqa: E402
 
 import envs  # noqa: E402
+from sb3_lorasa.lora import agent_layers  # noqa: E402
 from sb3_lorasa.networks import Critic, RecurrentActor  # noqa: E402
-from sb3_lorasa.vec_envs import make_vec_env  # noqa: E402
+from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env  # noqa: E402
 
 PAPER_SHAPE = {True: ["--num-envs", "16", "--num-steps", "250"], False: ["--num-envs", "10", "--num-steps", "320"]}
 
@@ -100,6 +105,32 @@ def profile(env: str, iterations: int, flags: list[str]) -> dict[str, float]:
     return med
 
 
+def update_gflop(env: str, epochs: int = 5) -> tuple[float, int]:
+    """(GFLOP of one MAPPO PS update at the paper's shape, agent-steps per update): 2 FLOP per
+    multiply-add, forward plus a backward of twice its cost."""
+    spec = EnvSpec.of(make_array_env(env))
+    actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete)
+    critic = Critic(spec.state_dim, spec.n_agents)
+    per_agent = sum(layer.weight[0].numel() for layer in agent_layers(actor).values())  # actor, per agent-step
+    per_agent += critic.net[3].weight.numel() + critic.net[5].weight.numel()  # the critic after its first layer
+    per_state = critic.net[1].weight.numel()  # the critic's first layer runs once per state
+    shape = PAPER_SHAPE[envs.is_mamujoco(env)]
+    steps = int(shape[1]) * int(shape[3])
+    macs = epochs * steps * (spec.n_agents * per_agent + per_state)
+    return 2 * 3 * macs / 1e9, steps * spec.n_agents
+
+
+def matmul_gflops(rows: int, repeats: int = 20) -> float:
+    """GFLOP/s of one (rows x 64) @ (64 x 192) matmul (a GRU projection of the update) on one thread."""
+    a, b = torch.randn(rows, 64), torch.randn(64, 192)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - start)
+    return 2 * rows * 64 * 192 / statistics.median(times) / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["walker3x2", "halfcheetah2x3", "3m", "MMM2"])
@@ -112,8 +143,10 @@ def main() -> None:
     print("| env | vec env | SPS | rollout s | env | actor | critic | rest of rollout | update s | "
           "forward passes | backward, Adam, rest |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    updates = []
     for env in opts.envs:
         m = profile(env, opts.iterations, shlex.split(opts.flags))
+        updates.append((env, m["update"]))
         rest = m["rollout"] - m["env"] - m["actor"] - m["critic"]
         forward = m["actor_fwd"] + m["critic_fwd"]
 
@@ -124,6 +157,14 @@ def main() -> None:
               f"{share(m['actor'], m['rollout'])} | {share(m['critic'], m['rollout'])} | {share(rest, m['rollout'])} | "
               f"{m['update']:.2f} | {share(forward, m['update'])} | {share(m['update'] - forward, m['update'])} |",
               flush=True)
+
+    print("\n| env | agent-steps per update | update GFLOP | update s | update GFLOP/s | matmul GFLOP/s | share |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for env, update_s in updates:
+        gflop, rows = update_gflop(env)
+        peak = matmul_gflops(rows // 10)  # the update's GRU step: one chunk step of every chunk and agent
+        print(f"| {env} | {rows:,} | {gflop:.1f} | {update_s:.2f} | {gflop / update_s:.1f} | {peak:.1f} | "
+              f"{100 * gflop / update_s / peak:.0f}% |", flush=True)
 
 
 if __name__ == "__main__":
