@@ -69,6 +69,7 @@ Implementation details (the numbers mark the code below):
      `--lora-bias` adds per-agent deltas on the biases and the LayerNorm affine parameters;
      `--lora-critic frozen|trained` gives the critic per-agent adapters, its own weights frozen or
      trained on. Every delta starts at zero, so policy and values are unchanged at the switch.
+     `--lora-target-rank R`: AdaLoRA's SVD-form adapters, pruned by importance to a mean rank R.
 
 Where the MaMuJoCo path still differs from the paper's code (ZBN111/ICML2025_LoRASA, its MuJoCo
 configs), on purpose or untested; none of these was changed without a measurement. `--preset paper`
@@ -114,6 +115,7 @@ import torch.nn.functional as F
 import tyro
 from tqdm import tqdm
 
+from sb3_lorasa.adaptive_rank import orthogonality_penalty, phase2_progress, prune_to_budget, update_importance
 from sb3_lorasa.beyond import add_critic_lora, alternate_block, phase2_actor_optimizer
 from sb3_lorasa.buffer import MultiAgentRolloutBuffer
 from sb3_lorasa.checkpoints import load_checkpoint, writing
@@ -248,6 +250,14 @@ class Args:
     lora_critic: Literal["none", "frozen", "trained"] = "none"
     """per-agent adapters on the critic's layers in phase 2, with the actor's rank, init, full-rank rule and
     learning rate; frozen: the critic's own weights stop training; trained: they train on [17]"""
+    lora_target_rank: int = 0
+    """AdaLoRA-style rank per agent and layer (0: off, the paper's fixed rank): every actor layer with --rank <
+    min(in, out) gets a delta P diag(s) Q of rank --rank, whose least important singular values are masked on a
+    schedule over phase 2 down to a total of this many per layer and agent, shared by all agents and layers
+    (sb3_lorasa/adaptive_rank.py) [17]"""
+    lora_orth_coef: float = 0.1
+    """with --lora-target-rank: coefficient of the orthogonality penalty ||P^T P - I||^2 + ||Q Q^T - I||^2 in the
+    actor loss (AdaLoRA's 0.1) [17]"""
     # ---- Transfer: a pretrained backbone, on its map or another one [1] ------------------------------
     pretrained: str | None = None
     """start from this PS run or checkpoint, loaded as weights only (a checkpoint from anyone is safe):
@@ -418,8 +428,19 @@ def resolve_args(args: Args, discrete: bool) -> Args:
         ),
         (args.alternate >= 0, f"--alternate must be >= 0, got {args.alternate}"),
         (
-            args.rank > 0 or not (args.alternate or args.lora_bias or args.lora_critic != "none"),
-            "--alternate, --lora-bias and --lora-critic act in phase 2: they need --rank > 0",
+            args.rank > 0 or not (args.alternate or args.lora_bias or args.lora_critic != "none"
+                                  or args.lora_target_rank),
+            "--alternate, --lora-bias, --lora-critic and --lora-target-rank act in phase 2: they need --rank > 0",
+        ),
+        (
+            0 <= args.lora_target_rank <= args.rank and args.lora_orth_coef >= 0,
+            f"--lora-target-rank must lie in [0, --rank ({args.rank})], got {args.lora_target_rank}, and "
+            f"--lora-orth-coef must be >= 0, got {args.lora_orth_coef}",
+        ),
+        (
+            not args.lora_target_rank or args.rank < args.hidden_size,
+            f"--lora-target-rank needs --rank ({args.rank}) < --hidden-size ({args.hidden_size}), so that a layer "
+            "can take the SVD form",
         ),
         (args.pretrained is not None or args.pretrained_critic == "transfer", "--pretrained-critic needs --pretrained"),
         (args.ratio == "joint" or not discrete, "--ratio per-dim needs continuous actions"),
@@ -508,7 +529,8 @@ def main(args: Args) -> Path:
         with torch.no_grad():
             before = actor(probe_obs[None], probe_hidden, starts)
             full_rank = full_rank_layers(actor, args.rank, args.lora_full_rank, args.lora_layers)
-            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank, args.lora_bias)
+            add_lora(actor, args.rank, args.lora_alpha, args.lora_layers, args.lora_init, full_rank, args.lora_bias,
+                     svd=args.lora_target_rank > 0)
             after = actor(probe_obs[None], probe_hidden, starts)
         actor_optimizer = phase2_actor_optimizer(actor, actor_optimizer, args)
         for group in critic_optimizer.param_groups:  # the critic carries on, at phase 2's rate
@@ -626,6 +648,7 @@ def main(args: Args) -> Path:
                 (args.lora_update_epochs, args.lora_clip_coef, args.lora_ent_coef) if phase == 2
                 else (args.update_epochs, args.clip_coef, args.ent_coef)
             )
+            adaptive = phase == 2 and args.lora_target_rank > 0  # [17] AdaLoRA's penalty, importance, pruning
             value_clip = clip if args.value_clip == "clip-coef" else args.value_clip
             for _ in range(epochs):
                 for mb in buffer.recurrent_chunks(
@@ -646,6 +669,8 @@ def main(args: Args) -> Path:
                     policy_loss = -masked_mean(surrogate, mb.alive)  # [6] alive agents only
                     entropy_mean = masked_mean(entropy, mb.alive)
                     actor_loss = policy_loss - ent_coef * entropy_mean
+                    if adaptive:  # [17] keeps P and Q close to orthonormal
+                        actor_loss = actor_loss + args.lora_orth_coef * orthogonality_penalty(actor)
                     new_values = critic(mb.states)
                     value_loss = masked_mean(
                         clipped_value_loss(new_values, mb.old_values_norm, value_norm.normalize(mb.returns),
@@ -658,6 +683,8 @@ def main(args: Args) -> Path:
                             f"value {float(value_loss)})"
                         )
                     gradient_step(actor_optimizer, actor_loss, actor_params, args.max_grad_norm)
+                    if adaptive:
+                        update_importance(actor)
                     gradient_step(critic_optimizer, value_loss, critic.parameters(), args.max_grad_norm)
 
                     with torch.no_grad():
@@ -669,8 +696,12 @@ def main(args: Args) -> Path:
                         stats["clipfrac"].append(
                             float(masked_mean(((ratio - 1).abs() > clip).float(), mb.alive))
                         )
-            update_s = time.perf_counter() - update_start
             iteration += 1
+            if adaptive:  # [17] mask the least important singular values down to this iteration's budget
+                done = phase2_progress(iteration, switch_iteration, args.total_timesteps, T * E)
+                logger.record("lora/rank_budget", prune_to_budget(actor, actor_optimizer, args.lora_target_rank, done))
+                logger.record("lora/orth_penalty", float(orthogonality_penalty(actor).detach()))
+            update_s = time.perf_counter() - update_start
 
             # ---- Logs, evaluation [10], checkpoints [11] ------------------------------------------------------
             entropy_per_agent = torch.stack(agent_entropy).mean(0).tolist()

@@ -1,4 +1,4 @@
-"""Beyond the paper: three phase-2 options that the paper lists as future work, not as its method.
+"""Beyond the paper: phase-2 options that the paper lists as future work, not as its method.
 
     --alternate K        after the switch, K iterations train the adapters with the shared backbone
                          frozen, then K the backbone with the adapters frozen, and so on
@@ -6,6 +6,8 @@
                          actor's LayerNorm affine parameters (`add_lora(bias=True)`, sb3_lorasa/lora.py)
     --lora-critic MODE   per-agent adapters on the centralised critic's linear layers (`CriticAdapters`);
                          `frozen`: the critic's own weights stop training, `trained`: they train on
+    --lora-target-rank R an AdaLoRA-style rank per agent and layer, pruned to an average of R by importance
+                         (sb3_lorasa/adaptive_rank.py; its checkpoint record is checked here with the others)
 
 Each is off by default, and with every option off phase 2 is exactly the paper's (the same
 arithmetic, the same random draws). Whether any of them helps is this package's question, measured
@@ -32,7 +34,7 @@ from sb3_lorasa.lora import adapter_pair, apply_agent_linear, lora_parameters
 CRITIC_MODES = ("none", "frozen", "trained")
 # The options' flags (Args field names) and their off values; a checkpoint's "lora" record names each
 # without its "lora_" prefix (checkpoints written before these options had none of them: all off).
-OPTIONS = {"alternate": 0, "lora_bias": False, "lora_critic": "none"}
+OPTIONS = {"alternate": 0, "lora_bias": False, "lora_critic": "none", "lora_target_rank": 0}
 
 
 def flag(name: str) -> str:

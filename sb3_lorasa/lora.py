@@ -25,6 +25,10 @@ sizes (hidden 64, rank 8) that is cheaper than two thin matmuls `(x A^T) B^T`
 Beyond the paper (`--lora-bias`, docs/phase2.md): `add_lora(..., bias=True)` also gives each adapted
 layer a per-agent, zero-initialised bias delta `lora_bias (n_agents, out)`, so agent i uses
 `b[g(i)] + lora_bias[i]`, and each `AgentLayerNorm` per-agent deltas on its affine parameters.
+`add_lora(..., svd=True)` (`--lora-target-rank`, sb3_lorasa/adaptive_rank.py) gives every layer with
+r < min(in, out) an adapter in SVD form, `(alpha / r) P_i diag(s_i * m_i) Q_i` (AdaLoRA): it is the
+product B A with the singular values `lora_s (n_agents, r)` between them (P_i = B_i, Q_i = A_i) and a
+0/1 mask `lora_mask` that prunes them.
 
 Two fast paths, both exact:
  - Outside autograd (rollouts, evaluation) a layer forms its per-agent weights once and reuses
@@ -91,7 +95,9 @@ class AgentLinear(nn.Module):
     Parameters: `weight (n_groups, out, in)`, `bias (n_groups, out)`; after `add_lora(rank)` also
     `lora_A (n_agents, rank, in)` and `lora_B (n_agents, out, rank)` with `scaling = alpha / rank`,
     or after `add_lora(rank, full_rank=True)` a full-rank `lora_delta (n_agents, out, in)`, scaling 1;
-    after `add_bias_delta()` a per-agent bias delta `lora_bias (n_agents, out)`.
+    after `add_bias_delta()` a per-agent bias delta `lora_bias (n_agents, out)`; after
+    `add_lora(rank, svd=True)` also the singular values `lora_s (n_agents, rank)` and the buffers
+    `lora_mask` (bool), `lora_importance`, `lora_uncertainty (n_agents, rank)` (sb3_lorasa/adaptive_rank.py).
     `group_of_agent (n_agents,)` is a buffer, so it is saved in the state dict.
     """
 
@@ -138,6 +144,9 @@ class AgentLinear(nn.Module):
         self.lora_B: nn.Parameter | None = None
         self.lora_delta: nn.Parameter | None = None
         self.lora_bias: nn.Parameter | None = None
+        self.lora_s: nn.Parameter | None = None  # the SVD form's singular values (--lora-target-rank)
+        for name in ("lora_mask", "lora_importance", "lora_uncertainty"):  # its mask and importance state
+            self.register_buffer(name, None)
         self._cache: tuple | None = None  # (key, tensors, params) of the last no-grad call
         self.reset_parameters()
         self._refresh_identity()
@@ -172,7 +181,9 @@ class AgentLinear(nn.Module):
         """Whether the layer has per-agent adapters (a low-rank product, a full-rank delta, a bias delta)."""
         return self.lora_A is not None or self.lora_delta is not None or self.lora_bias is not None
 
-    def add_lora(self, rank: int, alpha: float | None = None, init: str = "peft", full_rank: bool = False) -> None:
+    def add_lora(
+        self, rank: int, alpha: float | None = None, init: str = "peft", full_rank: bool = False, svd: bool = False
+    ) -> None:
         """Add per-agent adapters of rank `rank`; the output is unchanged (B A = 0 at the start).
 
         `init`: "peft" draws A from `nn.Linear`'s kaiming-uniform, U(+-1/sqrt(in)), and sets B = 0;
@@ -182,6 +193,12 @@ class AgentLinear(nn.Module):
         `rank * (in + out)` numbers per agent, as the paper counts them. `full_rank=True` instead
         trains that delta itself, `lora_delta (n_agents, out, in)`, zero at the start, with scaling 1
         (the authors' code on such narrow layers); `rank` and `alpha` then play no part.
+
+        `svd=True` (AdaLoRA's SVD form, `--lora-target-rank`; needs `rank < min(in, out)`): agent i's
+        delta is `(alpha / r) P_i diag(s_i * m_i) Q_i` with P_i = `lora_B[i]` (out x r, orthonormal
+        columns), Q_i = `lora_A[i]` (r x in, orthonormal rows), both drawn with `nn.init.orthogonal_`,
+        and s_i = `lora_s[i]` = 0, so the delta starts at zero while the gradient of each s_k,
+        `p_k^T G q_k`, does not; the mask m_i (`lora_mask`) starts all ones. `init` plays no part.
         """
         if self.lora_A is not None or self.lora_delta is not None:
             raise ValueError("AgentLinear.add_lora: this layer already has adapters")
@@ -197,7 +214,21 @@ class AgentLinear(nn.Module):
         alpha = float(rank if alpha is None else alpha)
         if not math.isfinite(alpha) or alpha <= 0:
             raise ValueError(f"AgentLinear.add_lora: alpha must be a positive number, got {alpha!r}")
-        lora_A, lora_B = adapter_pair(self.n_agents, self.in_features, self.out_features, rank, init, device, dtype)
+        if svd:
+            if rank >= min(self.in_features, self.out_features):
+                raise ValueError(f"AgentLinear.add_lora: the SVD form needs rank < min(in, out), got rank {rank} "
+                                 f"on a {self.out_features} x {self.in_features} layer")
+            lora_A = torch.empty(self.n_agents, rank, self.in_features, device=device, dtype=dtype)
+            lora_B = torch.empty(self.n_agents, self.out_features, rank, device=device, dtype=dtype)
+            for i in range(self.n_agents):  # orthonormal rows of Q_i, orthonormal columns of P_i
+                nn.init.orthogonal_(lora_A[i])
+                nn.init.orthogonal_(lora_B[i])
+            self.lora_s = nn.Parameter(torch.zeros(self.n_agents, rank, device=device, dtype=dtype))
+            self.lora_mask = torch.ones(self.n_agents, rank, dtype=torch.bool, device=device)
+            self.lora_importance = torch.zeros(self.n_agents, rank, device=device, dtype=dtype)
+            self.lora_uncertainty = torch.zeros(self.n_agents, rank, device=device, dtype=dtype)
+        else:
+            lora_A, lora_B = adapter_pair(self.n_agents, self.in_features, self.out_features, rank, init, device, dtype)
         self.lora_A, self.lora_B = nn.Parameter(lora_A), nn.Parameter(lora_B)
         self.lora_rank = rank
         self.lora_alpha = alpha
@@ -211,14 +242,23 @@ class AgentLinear(nn.Module):
         self.lora_bias = nn.Parameter(torch.zeros(self.n_agents, self.out_features, device=self.bias.device,
                                                   dtype=self.bias.dtype))
 
+    def singular_values(self, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """The SVD form's kept singular values `s_i * m_i`, `(n_agents or len(agents), rank)`: a pruned
+        value counts as zero, and its gradient is zero."""
+        s, mask = (self.lora_s, self.lora_mask) if agents is None else (self.lora_s[agents], self.lora_mask[agents])
+        return s * mask
+
     def delta_weight(self) -> torch.Tensor:
-        """The per-agent deltas `(alpha / r) B_i A_i` (or the full-rank `D_i`), shape `(n_agents, out, in)`."""
+        """The per-agent deltas `(alpha / r) B_i A_i` (or the full-rank `D_i`, or the SVD form's
+        `(alpha / r) P_i diag(s_i * m_i) Q_i`), shape `(n_agents, out, in)`."""
         if self.lora_delta is not None:
             return self.lora_delta
         if self.lora_A is None:
             return torch.zeros(
                 self.n_agents, self.out_features, self.in_features, device=self.weight.device, dtype=self.weight.dtype
             )
+        if self.lora_s is not None:  # P diag(s m) Q: scale P's columns by the kept singular values
+            return self.scaling * torch.bmm(self.lora_B * self.singular_values().unsqueeze(1), self.lora_A)
         return self.scaling * torch.bmm(self.lora_B, self.lora_A)
 
     def agent_weight(self, agents: torch.Tensor | None = None) -> torch.Tensor:
@@ -235,6 +275,8 @@ class AgentLinear(nn.Module):
         if self.lora_A is None:
             return base
         lora_A, lora_B = (self.lora_A, self.lora_B) if agents is None else (self.lora_A[agents], self.lora_B[agents])
+        if self.lora_s is not None:  # the SVD form: P_i diag(s_i m_i) Q_i
+            lora_B = lora_B * self.singular_values(agents).unsqueeze(1)
         return torch.baddbmm(base, lora_B, lora_A, alpha=self.scaling)  # W[g(i)] + s B_i A_i
 
     def agent_bias(self, agents: torch.Tensor | None = None) -> torch.Tensor | None:
@@ -277,8 +319,8 @@ class AgentLinear(nn.Module):
     def _cached(self) -> tuple:
         """`(weight, bias, weight (N, in, out), bias (N, 1, out))` of all agents, outside autograd."""
         params = self._parameters  # not nn.Module's __getattr__: this runs for every layer at every rollout step
-        names = ("weight", "bias", "lora_A", "lora_B", "lora_delta", "lora_bias")
-        own = (*(params.get(name) for name in names), self.group_of_agent)
+        names = ("weight", "bias", "lora_A", "lora_B", "lora_delta", "lora_bias", "lora_s")
+        own = (*(params.get(name) for name in names), self.group_of_agent, self.lora_mask)
         key = [self.lora_alpha, torch.is_inference_mode_enabled()]
         for t in own:
             if t is not None:
@@ -323,6 +365,8 @@ class AgentLinear(nn.Module):
         )
         if self.lora_A is not None:
             text += f", lora_rank={self.lora_rank}, lora_alpha={self.lora_alpha:g}"
+        if self.lora_s is not None:
+            text += ", lora_svd=True"
         if self.lora_delta is not None:
             text += ", lora_full_rank=True"
         if self.lora_bias is not None:
@@ -522,6 +566,7 @@ def add_lora(
     init: str = "peft",
     full_rank: Iterable[str] = (),
     bias: bool = False,
+    svd: bool = False,
 ) -> nn.Module:
     """Phase 2 of LoRASA: freeze every parameter of `module`, then add trainable per-agent adapters.
 
@@ -529,7 +574,9 @@ def add_lora(
     initialisation (`AgentLinear.add_lora`); the layers named in `full_rank` (a subset of `layers`)
     get a full-rank, zero-initialised delta instead of a rank-r product. `bias` (`--lora-bias`, beyond
     the paper) also adds zero-initialised per-agent deltas on the biases of those layers and on the
-    affine parameters of every `AgentLayerNorm`. Returns `module`.
+    affine parameters of every `AgentLayerNorm`. `svd` (`--lora-target-rank`, beyond the paper) gives
+    every other layer with `rank < min(in, out)` an adapter in SVD form (`AgentLinear.add_lora(svd=True)`);
+    a narrow layer keeps its full-rank delta or rank-r product. Returns `module`.
     """
     targets = _select(agent_layers(module), layers)
     if not targets:
@@ -538,7 +585,8 @@ def add_lora(
     for p in module.parameters():
         p.requires_grad_(False)
     for name, layer in targets.items():
-        layer.add_lora(rank, alpha, init, full_rank=name in full)
+        wide = rank < min(layer.in_features, layer.out_features)
+        layer.add_lora(rank, alpha, init, full_rank=name in full, svd=svd and wide and name not in full)
         if bias and layer.bias is not None:
             layer.add_bias_delta()
     if bias:
@@ -548,11 +596,12 @@ def add_lora(
 
 
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
-    """The adapter parameters (`lora_A`, `lora_B` or `lora_delta`, and `lora_bias`, of every adapted
-    layer, then the affine deltas of every adapted `AgentLayerNorm`)."""
+    """The adapter parameters (`lora_A`, `lora_B` or `lora_delta`, `lora_bias` and the SVD form's `lora_s`,
+    of every adapted layer, then the affine deltas of every adapted `AgentLayerNorm`)."""
     params = []
     for layer in agent_layers(module).values():
-        params += [p for p in (layer.lora_A, layer.lora_B, layer.lora_delta, layer.lora_bias) if p is not None]
+        own = (layer.lora_A, layer.lora_B, layer.lora_delta, layer.lora_bias, layer.lora_s)
+        params += [p for p in own if p is not None]
     for norm in agent_norms(module).values():
         params += [p for p in (norm.lora_weight, norm.lora_bias) if p is not None]
     return params
@@ -576,7 +625,8 @@ def merge_lora(module: nn.Module) -> nn.Module:
         layer.n_groups = layer.n_agents
         layer.group_of_agent = torch.arange(layer.n_agents, device=weight.device)
         layer._refresh_identity()
-        layer.lora_A = layer.lora_B = layer.lora_delta = layer.lora_bias = None
+        layer.lora_A = layer.lora_B = layer.lora_delta = layer.lora_bias = layer.lora_s = None
+        layer.lora_mask = layer.lora_importance = layer.lora_uncertainty = None
         layer.lora_rank, layer.lora_alpha = 0, 0.0
     for norm in agent_norms(merged).values():
         if not norm.adapted:
@@ -596,7 +646,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 def lora_state_dict(module: nn.Module) -> dict[str, dict]:
     """Adapters only, a small file to ship beside the backbone: `{layer name: {"lora_A", "lora_B",
     "alpha"}}`, or `{layer name: {"delta"}}` for a full-rank delta, plus `"bias_delta"` with a bias
-    delta; `{norm name: {"weight_delta", "bias_delta"}}` for an adapted `AgentLayerNorm`."""
+    delta; `{norm name: {"weight_delta", "bias_delta"}}` for an adapted `AgentLayerNorm`. The SVD form
+    adds `"lora_s"`, `"mask"`, `"importance"` and `"uncertainty"` (what --resume needs to prune on)."""
     state = {}
     for name, layer in agent_layers(module).items():
         if layer.lora_delta is not None:
@@ -607,6 +658,13 @@ def lora_state_dict(module: nn.Module) -> dict[str, dict]:
                 "lora_B": layer.lora_B.detach().clone(),
                 "alpha": layer.lora_alpha,
             }
+        if layer.lora_s is not None:
+            state[name].update({
+                "lora_s": layer.lora_s.detach().clone(),
+                "mask": layer.lora_mask.clone(),
+                "importance": layer.lora_importance.clone(),
+                "uncertainty": layer.lora_uncertainty.clone(),
+            })
         if layer.lora_bias is not None:
             state.setdefault(name, {})["bias_delta"] = layer.lora_bias.detach().clone()
     for name, norm in agent_norms(module).items():
@@ -644,6 +702,14 @@ def _check_adapter_entry(name: str, layer: AgentLinear, entry: dict) -> None:
         raise ValueError(f"{what} the module has a full-rank delta, the file a rank-{A.shape[1]} adapter")
     if layer.lora_A is not None and layer.lora_rank != A.shape[1]:
         raise ValueError(f"{what} rank mismatch (module {layer.lora_rank}, file {A.shape[1]})")
+    if layer.lora_A is not None and ("lora_s" in entry) != (layer.lora_s is not None):
+        has = ("the file", "the module") if "lora_s" in entry else ("the module", "the file")
+        raise ValueError(f"{what} {has[0]} has an adapter in SVD form (--lora-target-rank), {has[1]} a rank-r product")
+    if "lora_s" in entry:
+        saved = {key: tuple(entry[key].shape) for key in ("lora_s", "mask", "importance", "uncertainty")}
+        if any(shape != (layer.n_agents, A.shape[1]) for shape in saved.values()):
+            raise ValueError(f"{what} saved SVD-form state {saved} does not fit (n_agents={layer.n_agents}, "
+                             f"rank={A.shape[1]})")
 
 
 def _check_norm_entry(name: str, norm: AgentLayerNorm, entry: dict) -> None:
@@ -656,8 +722,8 @@ def _check_norm_entry(name: str, norm: AgentLayerNorm, entry: dict) -> None:
 def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module:
     """Load adapters saved by `lora_state_dict`. Layers without adapters get them (frozen backbone).
 
-    The saved layer set, agent count, kinds (rank-r or full-rank, with or without bias and LayerNorm
-    deltas) and ranks must match the module; a mismatch raises `ValueError` naming it. Returns `module`.
+    The saved layer set, agent count, kinds (rank-r, SVD form or full-rank, with or without bias and
+    LayerNorm deltas) and ranks must match the module; a mismatch raises `ValueError` naming it. Returns `module`.
     """
     layers, norms = agent_layers(module), agent_norms(module)
     adapted = {n for n, layer in {**layers, **norms}.items() if layer.adapted}
@@ -698,10 +764,15 @@ def load_lora_state_dict(module: nn.Module, state: dict[str, dict]) -> nn.Module
                 layer.lora_delta.copy_(entry["delta"])
         else:
             if layer.lora_A is None:
-                layer.add_lora(int(entry["lora_A"].shape[1]), entry["alpha"])
+                layer.add_lora(int(entry["lora_A"].shape[1]), entry["alpha"], svd="lora_s" in entry)
             with torch.no_grad():
                 layer.lora_A.copy_(entry["lora_A"])
                 layer.lora_B.copy_(entry["lora_B"])
+                if "lora_s" in entry:
+                    layer.lora_s.copy_(entry["lora_s"])
+                    layer.lora_mask.copy_(entry["mask"])
+                    layer.lora_importance.copy_(entry["importance"])
+                    layer.lora_uncertainty.copy_(entry["uncertainty"])
             layer.lora_alpha = float(entry["alpha"])
         if "bias_delta" in entry:
             if layer.lora_bias is None:

@@ -169,7 +169,8 @@ class RecurrentActor(nn.Module):
     @torch.no_grad()
     def diagnostics(self) -> dict[str, float]:
         """For the logs, what shows a collapse in phase 2: each agent's mean action std (continuous
-        actions) and, per adapted layer, the mean over agents of the delta's Frobenius norm."""
+        actions) and, per adapted layer, the mean over agents of the delta's Frobenius norm (and of the
+        rank kept, for adapters in SVD form)."""
         result = {}
         if not self.discrete:
             std = self.head.log_std().exp()
@@ -178,6 +179,8 @@ class RecurrentActor(nn.Module):
         for name, layer in agent_layers(self).items():
             if layer.adapted:
                 result[f"lora/delta_norm/{name}"] = float(torch.linalg.matrix_norm(layer.delta_weight()).mean())
+            if layer.lora_mask is not None:  # --lora-target-rank: the mean over agents of the rank kept
+                result[f"lora/kept_rank/{name}"] = float(layer.lora_mask.sum(-1).double().mean())
         return result
 
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
