@@ -75,7 +75,7 @@ def perturb(params) -> None:
 def options(**overrides) -> SimpleNamespace:
     """The flags the phase-2 helpers read, as the scripts resolve them."""
     base = dict(rank=RANK, lora_alpha=float(RANK), lora_init="authors", lora_full_rank="narrow",
-                lora_learning_rate=1e-2, alternate=0, lora_bias=False, lora_critic="none")
+                lora_learning_rate=1e-2, alternate=0, lora_bias=False, lora_critic="none", lora_target_rank=0)
     return SimpleNamespace(**{**base, **overrides})
 
 
