@@ -11,7 +11,9 @@
 3. Spectra of the deltas (beyond the paper): per adapted layer and agent, the rank whose singular
    values hold 90% of ||dW_i||_F^2, against the adapter's rank r; `--spectra-figure PATH` draws the
    singular values of every agent's delta, one panel per layer.
-4. Wasserstein distances between the agents' action distributions, from episodes of the merged
+4. Ranks kept (`--lora-target-rank`, beyond the paper): per layer in SVD form, the rank each agent
+   kept after pruning, against the initial rank r.
+5. Wasserstein distances between the agents' action distributions, from episodes of the merged
    policy (sampled actions unless --deterministic; see sb3_lorasa/analysis.py).
 
 Works on checkpoints of algos/mappo_lora.py and algos/a2po_lora.py; a checkpoint from before the
@@ -30,7 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file fr
 
 import numpy as np
 
-from sb3_lorasa.analysis import action_distances, delta_spectra, layer_norms, load_actor, sparsity_comparison
+from sb3_lorasa.analysis import (
+    action_distances,
+    delta_spectra,
+    kept_ranks,
+    layer_norms,
+    load_actor,
+    sparsity_comparison,
+)
 from sb3_lorasa.errors import ConfigError
 
 SUMMARY_POINTS = 10  # thresholds of the 100 shown in the sparsity table
@@ -125,6 +134,14 @@ def plot_spectra(spectra: dict[str, dict[str, np.ndarray]], title: str, path: Pa
     return path
 
 
+def kept_rank_table(kept: dict[str, dict]) -> str:
+    rows = [[name, PAPER_NAMES.get(name, ""), str(v["rank"]), " / ".join(str(int(k)) for k in v["kept"]),
+             f"{v['kept'].mean():.2f}"] for name, v in kept.items()]
+    total = sum(int(v["kept"].sum()) for v in kept.values())
+    rows.append(["all", "", str(sum(v["rank"] * len(v["kept"]) for v in kept.values())), f"{total} kept in all", ""])
+    return markdown_table(["layer", "paper", "r", "kept rank (agent 0 / 1 / ...)", "mean over agents"], rows)
+
+
 def distance_table(dist: np.ndarray) -> str:
     n = dist.shape[0]
     rows = [[f"agent {i}"] + [f"{dist[i, j]:.4f}" for j in range(n)] for i in range(n)]
@@ -171,6 +188,11 @@ def main() -> None:
         if args.spectra_figure:
             title = f"{arch['env']}, {method}, step {backbone.get('global_step', '?')}: singular values of dW_i"
             print(f"wrote {plot_spectra(spectra, title, args.spectra_figure)}\n")
+
+    kept = kept_ranks(actor)
+    if kept:
+        print("## Ranks kept by --lora-target-rank (the SVD form's unmasked singular values)\n")
+        print(kept_rank_table(kept) + "\n")
 
     mode = "greedy" if args.deterministic else "sampled"
     print(f"## Wasserstein distances between agents' action distributions ({args.episodes} episodes, {mode})\n")

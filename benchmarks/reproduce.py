@@ -7,7 +7,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
     python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
-    python benchmarks/reproduce.py --grid beyond --workers 2      # docs/phase2.md's options: 3.8 h from scratch
+    python benchmarks/reproduce.py --grid beyond --workers 2      # docs/phase2.md's options: 4.4 h from scratch
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
     python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (see Sizing)
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
@@ -125,14 +125,16 @@ def phase2_flags(options: dict[str, str]) -> tuple[str, ...]:
     return tuple(x for item in flags.items() for x in item)
 
 
-# Beyond the paper (docs/phase2.md): each option of sb3_lorasa/beyond.py on top of the authors' phase 2
-# (the `lora-authors` row, today's default, so the phase-2 grids' finished cells are reused). K = 10 is a
-# first guess, not tuned: 35 blocks of the 700k-step MaMuJoCo phase 2, 26 of 3s5z's 210k.
+# Beyond the paper (docs/phase2.md): each option of sb3_lorasa/beyond.py and adaptive_rank.py on top of the
+# authors' phase 2 (the `lora-authors` row, today's default, so the phase-2 grids' finished cells are reused).
+# K = 10 is a first guess, not tuned: 35 blocks of the 700k-step MaMuJoCo phase 2, 26 of 3s5z's 210k.
 BEYOND_OPTIONS = {
     "lora-alternate": ("--alternate", "10"),
     "lora-bias": ("--lora-bias",),
     "lora-critic-frozen": ("--lora-critic", "frozen"),
     "lora-critic-trained": ("--lora-critic", "trained"),
+    # AdaLoRA-style rank per agent and layer: rank 8 pruned to a mean of 4 (half the singular values), a first guess
+    "lora-adaptive-rank": ("--lora-target-rank", "4"),
 }
 
 ALL_METHODS: dict[str, Method] = {

@@ -4,6 +4,7 @@
     layer_norms(actor)                                # Frobenius norms per layer (shared, merged, delta)
     sparsity_comparison(actor)                        # % of |weights| >= 100 thresholds, shared vs delta
     delta_spectra(actor)                              # singular values of each dW_i, the rank of 90% energy
+    kept_ranks(actor)                                 # --lora-target-rank: the rank each agent kept per layer
     action_distances(actor, "3m", episodes=10)        # (N, N) Wasserstein distances between agents
     actor_sizes(spec, rank=8, clusters=[0, 0, 1])     # (total, trainable) actor parameters per method
 
@@ -12,7 +13,8 @@ Notation: for an adaptable layer (`AgentLinear`, the GRU projections included) a
 `g(i) = 0` for every agent; under SePS / NPS `W[g(i)]` is the agent's cluster / own weight.
 Only weight matrices are analysed: biases and LayerNorms carry no adapters.
 
-`load_actor` is `sb3_lorasa.checkpoints.load_actor`, re-exported here.
+`load_actor` is `sb3_lorasa.checkpoints.load_actor`, and `kept_ranks` is
+`sb3_lorasa.adaptive_rank.kept_ranks`, re-exported here.
 `benchmarks/policy_analysis.py` prints all three for a checkpoint as markdown tables.
 """
 
@@ -25,6 +27,7 @@ import torch
 from scipy.stats import wasserstein_distance
 
 import envs
+from sb3_lorasa.adaptive_rank import kept_ranks
 from sb3_lorasa.checkpoints import load_actor
 from sb3_lorasa.evaluation import policy_step
 from sb3_lorasa.lora import AgentLinear, add_lora, agent_layers, count_parameters, merge_lora
@@ -39,6 +42,7 @@ __all__ = [
     "sparsity_comparison",
     "delta_spectra",
     "energy_rank",
+    "kept_ranks",
     "pairwise_wasserstein",
     "collect_actions",
     "action_distances",
