@@ -277,6 +277,15 @@ class Critic(nn.Module):
         x = F.linear(normed, fc1.weight, fc1.bias).unsqueeze(-2) + inv_std.unsqueeze(-1) * offsets
         return self.net[5](torch.relu(self.net[3](torch.relu(x)))).squeeze(-1)
 
+    def forward_by_definition(self, state: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """The critic as defined, each agent's row `[state, id_i]` through `self.net`: what `forward`
+        computes with fewer operations, for the plain critic (no `--lora-critic` adapters); kept for the
+        tests and benchmarks/critic_forward.py."""
+        ids = self.agent_ids if agents is None else self.agent_ids[agents]
+        rows = torch.cat([state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), state.shape[-1]),
+                          ids.expand(*state.shape[:-1], *ids.shape)], dim=-1)
+        return self.net(rows).squeeze(-1)
+
 
 class ValueNormalizer:
     """MAPPO's ValueNorm, on SB3's RunningMeanStd: the critic predicts normalised values; returns are

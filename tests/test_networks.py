@@ -1,4 +1,5 @@
-"""The critic's fast forward equals its definition: `net(cat([state, one-hot id_i]))` for every agent i."""
+"""The critic's forward equals its definition (`Critic.forward_by_definition`: `net(cat([state, one-hot id_i]))`
+for every agent i), values and gradients."""
 
 import pytest
 import torch
@@ -12,14 +13,6 @@ F64 = torch.float64
 # stay below 20 (parameters 0.5 N(0, 1), states 3 N(0, 1) + 1). Gradients sum that over 2 x 5 x N rows.
 VALUE_TOL = sum_tolerance(terms=4 * (S + 8 + 2 * H), magnitude=20.0, dtype=F64)
 GRAD_TOL = sum_tolerance(terms=10 * N * 4 * (S + 8 + 2 * H), magnitude=20.0, dtype=F64)
-
-
-def by_definition(critic: Critic, state: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
-    """The critic as it is defined: each agent's row `[state, id_i]` through `critic.net`."""
-    ids = critic.agent_ids if agents is None else critic.agent_ids[agents]
-    rows = torch.cat([state.unsqueeze(-2).expand(*state.shape[:-1], len(ids), S),
-                      ids.expand(*state.shape[:-1], *ids.shape)], dim=-1)
-    return critic.net(rows).squeeze(-1)
 
 
 def random_critic(width: int | None, seed: int = 0) -> Critic:
@@ -40,13 +33,13 @@ def test_critic_equals_its_definition(width, agents):
     index = None if agents is None else torch.tensor(agents)
 
     fast = critic(state, index)
-    reference = by_definition(critic, state, index)
+    reference = critic.forward_by_definition(state, index)
     assert fast.shape == (2, 5, N if agents is None else len(agents))
     torch.testing.assert_close(fast, reference, **VALUE_TOL)
 
     weights = torch.randn(fast.shape, generator=gen, dtype=F64)  # a loss that weighs every output
     fast_grads = torch.autograd.grad((fast * weights).sum(), list(critic.parameters()))
-    reference_grads = torch.autograd.grad((by_definition(critic, state, index) * weights).sum(),
+    reference_grads = torch.autograd.grad((critic.forward_by_definition(state, index) * weights).sum(),
                                           list(critic.parameters()))
     for name, a, b in zip([n for n, _ in critic.named_parameters()], fast_grads, reference_grads, strict=True):
         torch.testing.assert_close(a, b, **GRAD_TOL, msg=lambda m, name=name: f"{name}: {m}")
@@ -56,5 +49,5 @@ def test_critic_of_one_state_row():
     """A rollout step's state `(E, S)` and a single state `(S,)` give the same values as the definition."""
     critic = random_critic(None)
     state = torch.randn(3, S, dtype=F64, generator=torch.Generator().manual_seed(2))
-    torch.testing.assert_close(critic(state), by_definition(critic, state), **VALUE_TOL)
-    torch.testing.assert_close(critic(state[0]), by_definition(critic, state[0]), **VALUE_TOL)
+    torch.testing.assert_close(critic(state), critic.forward_by_definition(state), **VALUE_TOL)
+    torch.testing.assert_close(critic(state[0]), critic.forward_by_definition(state[0]), **VALUE_TOL)
