@@ -64,7 +64,6 @@ def main() -> None:
         torch.manual_seed(0)
         critic = Critic(spec.state_dim, spec.n_agents)
         rows = 4000 if envs.is_mamujoco(env) else 3200
-        state = torch.randn(rows, spec.state_dim)
         m = measure(critic, torch.randn(rows, spec.state_dim), opts.rounds)
         print(f"| {env} | {spec.n_agents} | {spec.state_dim} | {rows} | {m['def']:.2f} | {m['fwd']:.2f} "
               f"({m['def'] / m['fwd']:.1f}x) | {m['def+bwd']:.2f} | {m['fwd+bwd']:.2f} "
