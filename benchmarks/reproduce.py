@@ -150,9 +150,18 @@ ALL_METHODS: dict[str, Method] = {
 ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS, "phase2": PHASE2}
 EVALS_PER_RUN = 20
 EVAL_EPISODES = {True: 10, False: 32}  # by envs.is_mamujoco, as in the paper's tables
-# Estimated unloaded training SPS on one thread (measured at load 4-5 x 1.4; see Sizing).
-SPS = {"3m": 1300, "8m": 1000, "2s3z": 1000, "3s5z": 1000, "1c3s5z": 900, "MMM": 900,
-       "halfcheetah2x3": 2700, "walker3x2": 860, "ant4x2": 700}
+# Training SPS of MAPPO PS on one thread at the scripts' defaults. Remeasured on 2026-12-21 (2-core AMD
+# EPYC, after issue 36's critic change): halfcheetah2x3 and 3m as the medians of two runs at a time
+# (docs/benchmarks/throughput), walker3x2 and 2s3z one at a time (benchmarks/train_speed.py); the
+# others are the older estimates (measured at load 4-5 x 1.4; see Sizing).
+SPS = {"3m": 3900, "8m": 1000, "2s3z": 3000, "3s5z": 1000, "1c3s5z": 900, "MMM": 900,
+       "halfcheetah2x3": 2800, "walker3x2": 2300, "ant4x2": 700}
+# With --preset paper (16 x 250 on MaMuJoCo, 10 x 320 on SMAC maps, 1 minibatch): two runs at a time,
+# `python algos/mappo_lora.py --preset paper --env ENV --rank 0` for 6 iterations, the median SPS.
+PRESET_SPS = {"walker3x2": 2600, "MMM2": 1580}
+# Greedy evaluation, env steps/s: 10 episodes of a trained halfcheetah2x3 policy (1000 steps each) took
+# 6.6 s; combat maps are left at the older 3000 (32 episodes of 3m took 0.8 s).
+EVAL_SPS = {True: 1500, False: 3000}  # by envs.is_mamujoco
 START_S = 5.0  # start-up of one script process (imports, env construction)
 
 
@@ -497,11 +506,12 @@ def check_slurm(partition: str | None, minutes: int) -> str | None:
     return None
 
 
-def run_seconds(env: str, steps: float, eval_interval: int, episodes: int, legs: int = 1, cost: float = 1.0) -> float:
-    """Estimated worker-seconds of one training run: `steps` env steps at `SPS` (times `cost`), its
-    evals (`episodes` every `eval_interval` steps, about 3000 env steps/s) and `legs` process start-ups."""
+def run_seconds(env: str, steps: float, eval_interval: int, episodes: int, legs: int = 1, cost: float = 1.0,
+                sps: dict[str, float] = SPS) -> float:
+    """Estimated worker-seconds of one training run: `steps` env steps at `sps` (times `cost`), its
+    evals (`episodes` every `eval_interval` steps, at `EVAL_SPS`) and `legs` process start-ups."""
     eval_steps = steps / eval_interval * episodes * (1000 if envs.is_mamujoco(env) else 100)
-    return steps * cost / SPS.get(env, 1000) + eval_steps / 3000 + legs * START_S
+    return steps * cost / sps.get(env, 1000) + eval_steps / EVAL_SPS[envs.is_mamujoco(env)] + legs * START_S
 
 
 def plan(cells: list[GridCell], workers: int) -> str:
@@ -518,7 +528,8 @@ def plan(cells: list[GridCell], workers: int) -> str:
             cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0  # (docs/benchmarks.md)
         episodes = int(cell.extra[cell.extra.index("--eval-episodes") + 1])
         legs = 1 + len(cell.keeps) + (cell.budget // (2 * cell.eval_interval) if "auto" in cell.keeps else 0)
-        seconds += run_seconds(cell.env, steps, cell.eval_interval, episodes, legs, cost)
+        sps = PRESET_SPS if "--preset" in cell.extra else SPS  # the paper's larger rollouts train faster per step
+        seconds += run_seconds(cell.env, steps, cell.eval_interval, episodes, legs, cost, sps)
     hours = seconds / 3600
     return (f"{len(cells)} cells, {len(cells) - len(todo)} finished; the rest about {hours:.1f} worker-hours: "
             f"{hours / workers:.1f} h on {workers} workers")

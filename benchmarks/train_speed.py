@@ -175,7 +175,7 @@ def goals_table(against: str, rounds: int, iterations: int) -> None:
                                capture_output=True, text=True)
         if added.returncode != 0:
             sys.exit(f"error: cannot check out revision {against!r}: {added.stderr.strip()}")
-        revision = subprocess.run(["git", "-C", str(old), "log", "-1", "--format=%h %s"], capture_output=True,
+        revision = subprocess.run(["git", "-C", str(old), "log", "-1", "--format=%h of %cs"], capture_output=True,
                                   text=True).stdout.strip()[:90]
         sps = {(case, env, tree): [] for case, env, _, _ in GOALS for tree in ("this", "old")}
         raw, phases = {}, {"walker3x2": [], "3m": []}
