@@ -2,7 +2,7 @@
 draw the figures and print the claims table.
 
     python benchmarks/reproduce.py --grid smoke                   # the test suite's run, under a minute
-    python benchmarks/reproduce.py --grid main --workers 2        # about 4.2 h on 2 cores (see Sizing)
+    python benchmarks/reproduce.py --grid main --workers 2        # about 3.3 h on 2 cores (see Sizing)
     python benchmarks/reproduce.py --grid ranks --workers 2       # about 25 min
     python benchmarks/reproduce.py --grid switch --workers 2      # about 65 min
     python benchmarks/reproduce.py --grid layers --workers 2      # about 20 min
@@ -63,8 +63,11 @@ the weakest). That is about 12-15 k worker-seconds of training plus about 3 k of
 on 2 workers (`--plan` said 2.2 h; that grid took 2 h 9 min). With MTL, SePS and SePS+LoRA
 added (SePS on the envs with 3+ agents) the main grid has 110 cells, and `--plan` says 4.2 h.
 The ablations run 3 seeds on one env each: ranks on 2s3z, layers on halfcheetah2x3, the switch on
-walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS`; rerun it with the
-throughput issue's speedups and raise the budgets to fill the same time.
+walker3x2 and 2s3z. `--plan` prints the estimate of any grid from `SPS` (`PRESET_SPS` for runs with
+`--preset`); with the SPS remeasured on 2026-12-21 after the throughput work it says 3.3 h for the
+main grid. Checked against 12 runs at the scripts' defaults, two at a time (docs/benchmarks/throughput):
+on an otherwise idle machine a halfcheetah2x3 run of 1M steps took 8.4-8.7 minutes against its
+estimate of 8.3, a 3m run of 500k 2.4-2.6 minutes against 2.3.
 """
 
 from __future__ import annotations
