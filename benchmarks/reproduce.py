@@ -392,6 +392,7 @@ class SubmititLauncher(Launcher):
             params["slurm_partition"] = partition
         self.executor.update_parameters(**params)
         self.states: dict[str, str] = {}  # job id ("12_3") -> Slurm state, from the last sacct call
+        self.ended_in: dict[str, int] = {}  # job id -> consecutive sacct calls that showed it ended
         self.heard = time.monotonic()  # the last time sacct answered
 
     def submit(self, cells: list[GridCell]) -> list:
@@ -416,11 +417,14 @@ class SubmititLauncher(Launcher):
             return
         self.heard = time.monotonic()
         self.states.update(parse_sacct(out))
+        for job in jobs:  # a task cancelled in a pending range can read as ended for one call, then run
+            ended = self.states.get(job.job_id, "PENDING") not in SLURM_ACTIVE
+            self.ended_in[job.job_id] = self.ended_in.get(job.job_id, 0) + 1 if ended else 0
 
     def done(self, job) -> bool:
         if self.cluster != "slurm":
             return job.done()
-        return job.paths.result_pickle.exists() or self.states.get(job.job_id, "PENDING") not in SLURM_ACTIVE
+        return job.paths.result_pickle.exists() or self.ended_in.get(job.job_id, 0) >= 2  # ended, twice in a row
 
     def succeeded(self, job) -> bool:
         if self.cluster == "slurm" and not job.paths.result_pickle.exists():
@@ -434,7 +438,8 @@ class SubmititLauncher(Launcher):
 
 def parse_sacct(out: str) -> dict[str, str]:
     """`sacct -n -P -X -o JobID,State` lines -> {job id: state}; pending array ranges ("12_[3-5%2]")
-    expand to their elements, and "CANCELLED by 0" reads as CANCELLED."""
+    expand to their elements (a task's own row wins over its range's), and "CANCELLED by 0" reads as
+    CANCELLED."""
     states = {}
     for line in out.splitlines():
         if "|" not in line:
@@ -445,7 +450,7 @@ def parse_sacct(out: str) -> dict[str, str]:
             for part in match.group(2).split(","):
                 first, _, last = part.partition("-")
                 for index in range(int(first), int(last or first) + 1):
-                    states[f"{match.group(1)}_{index}"] = state
+                    states.setdefault(f"{match.group(1)}_{index}", state)
         else:
             states[job_id] = state
     return states
