@@ -20,6 +20,9 @@ import pytest
 import torch
 from _scripts import last, load_script, quick_args, read_csv
 from _tolerance import sum_tolerance
+
+# the sizes and helpers of the other phase-2 options' tests
+from test_beyond import HIDDEN, OBS, RANK, N, actor_inputs, make_actor, perturb  # noqa: E402
 from torch import nn
 
 from sb3_lorasa.adaptive_rank import (
@@ -48,38 +51,18 @@ from sb3_lorasa.lora import (
     lora_state_dict,
     merge_lora,
 )
-from sb3_lorasa.networks import RecurrentActor, full_rank_layers
+from sb3_lorasa.networks import full_rank_layers
 
-N, OBS, ACT, HIDDEN, RANK = 3, 7, 2, 16, 8
 F64 = torch.float64
 # As tests/test_beyond.py: an actor output over 4 steps adds about 4 (OBS + 4 x 16) terms of size below 10.
 ACTOR_TOL = sum_tolerance(terms=4 * (OBS + 4 * HIDDEN), magnitude=10.0, dtype=F64)
 PHASE2 = [("peft", "none"), ("authors", "narrow")]
 
 
-def make_actor(discrete: bool = False) -> RecurrentActor:
-    torch.manual_seed(0)
-    return RecurrentActor(OBS, N, 5 if discrete else ACT, discrete=discrete, hidden_size=HIDDEN)
-
-
 def svd_actor(init: str = "authors", full: str = "narrow", discrete: bool = False, bias: bool = False):
     actor = make_actor(discrete)
     add_lora(actor, RANK, None, None, init, full_rank_layers(actor, RANK, full, None), bias=bias, svd=True)
     return actor
-
-
-def actor_inputs(dtype: torch.dtype = torch.float32):
-    torch.manual_seed(1)
-    obs = torch.randn(4, 5, N, OBS, dtype=dtype)
-    starts = torch.zeros(4, 5, dtype=dtype)
-    starts[2, 1] = 1.0
-    return obs, torch.randn(5, N, HIDDEN, dtype=dtype), starts
-
-
-def perturb(params) -> None:
-    with torch.no_grad():
-        for p in params:
-            p.normal_(std=0.3)
 
 
 def wide(layer: AgentLinear) -> bool:
