@@ -75,6 +75,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import re
 import shlex
 import shutil
@@ -376,10 +377,13 @@ SUBMITIT_SIGNAL_S = 90  # submitit signals a job this long before its time limit
 class SubmititLauncher(Launcher):
     """Cells as Slurm job arrays through submitit; each job runs `reproduce.py --run-cell SPEC`.
 
-    On a Slurm cluster the launcher reads the jobs' states itself, with one `sacct` call per poll:
-    submitit's watcher may wait up to 10 minutes between calls, and a job that dies without writing
-    its result (SIGKILL, out of memory, `scancel`) is only known from Slurm's accounting. When sacct
-    does not answer for `silence_s`, `refresh` raises `SlurmSilent` rather than wait forever."""
+    On a Slurm cluster the launcher reads the jobs' states itself, with one `sacct` and one `squeue`
+    call per poll: submitit's watcher may wait up to 10 minutes between calls, and a job that dies
+    without writing its result (SIGKILL, out of memory, `scancel`) is only known from Slurm's
+    accounting. A job has ended when sacct says so twice in a row and squeue no longer lists it as
+    active; every change of a job's state goes to `slurm_states.log` in the submitit folder. When
+    either command does not answer for `silence_s`, `refresh` raises `SlurmSilent` rather than wait
+    forever."""
 
     def __init__(self, folder: Path, cluster: str, partition: str | None, minutes: int, cpus: int,
                  silence_s: float = 600.0) -> None:
@@ -393,6 +397,8 @@ class SubmititLauncher(Launcher):
         self.executor.update_parameters(**params)
         self.states: dict[str, str] = {}  # job id ("12_3") -> Slurm state, from the last sacct call
         self.ended_in: dict[str, int] = {}  # job id -> consecutive sacct calls that showed it ended
+        self.seen: dict[str, tuple] = {}  # job id -> (sacct state, squeue state) last written to state_log
+        self.state_log = Path(folder) / "slurm_states.log"
         self.heard = time.monotonic()  # the last time sacct answered
 
     def submit(self, cells: list[GridCell]) -> list:
@@ -405,21 +411,35 @@ class SubmititLauncher(Launcher):
         if self.cluster != "slurm" or not jobs:
             return
         arrays = sorted({job.job_id.split("_")[0] for job in jobs})
-        try:
-            out = subprocess.run(["sacct", "-n", "-P", "-X", "-o", "JobID,State", "-j", ",".join(arrays)],
-                                 capture_output=True, text=True, timeout=30, check=True).stdout
-        except (OSError, subprocess.SubprocessError) as err:
-            silent = time.monotonic() - self.heard
-            if silent > self.silence_s:
-                detail = getattr(err, "stderr", None) or err
-                raise SlurmSilent(f"Slurm's accounting (sacct) has not answered for {silent:.0f} s "
-                                  f"(last error: {str(detail).strip()})") from None
-            return
+        commands = {"accounting (sacct)": ["sacct", "-n", "-P", "-X", "-o", "JobID,State", "-j", ",".join(arrays)],
+                    "controller (squeue)": ["squeue", "-h", "-r", "-u", str(os.getuid()), "-o", "%i|%T"]}
+        readings = {}
+        for what, command in commands.items():
+            try:
+                readings[what] = subprocess.run(command, capture_output=True, text=True, timeout=30, check=True).stdout
+            except (OSError, subprocess.SubprocessError) as err:
+                silent = time.monotonic() - self.heard
+                if silent > self.silence_s:
+                    detail = getattr(err, "stderr", None) or err
+                    raise SlurmSilent(f"Slurm's {what} has not answered for {silent:.0f} s "
+                                      f"(last error: {str(detail).strip()})") from None
+                return
         self.heard = time.monotonic()
-        self.states.update(parse_sacct(out))
-        for job in jobs:  # a task cancelled in a pending range can read as ended for one call, then run
-            ended = self.states.get(job.job_id, "PENDING") not in SLURM_ACTIVE
+        self.states.update(parse_sacct(readings["accounting (sacct)"]))
+        queued = parse_sacct(readings["controller (squeue)"])  # the controller's own view of the jobs it holds
+        for job in jobs:
+            # sacct can show a task still pending as CANCELLED after another task of its array was
+            # cancelled (their shared pending record, Slurm 22.05), so a job squeue lists as active
+            # has not ended, whatever sacct says
+            state, in_queue = self.states.get(job.job_id, "PENDING"), queued.get(job.job_id)
+            ended = state not in SLURM_ACTIVE and in_queue not in SLURM_ACTIVE
             self.ended_in[job.job_id] = self.ended_in.get(job.job_id, 0) + 1 if ended else 0
+            if self.seen.get(job.job_id) != (state, in_queue):  # a record of every change, to debug a grid
+                self.seen[job.job_id] = (state, in_queue)
+                self.state_log.parent.mkdir(parents=True, exist_ok=True)
+                with open(self.state_log, "a") as log:
+                    log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {job.job_id} sacct {state} "
+                              f"squeue {in_queue or '-'}\n")
 
     def done(self, job) -> bool:
         if self.cluster != "slurm":

@@ -149,3 +149,45 @@ def test_bad_slurm_set_ups_are_one_line_errors(tmp_path, flags, scripts, message
     assert done.returncode == 1
     assert done.stderr.strip().splitlines()[-1].startswith(message), done.stderr[-2000:]
     assert not (tmp_path / "runs").exists()  # nothing was submitted
+
+
+class StandInJob:
+    """What the launcher reads of a submitit job: its id and where its result would be."""
+
+    def __init__(self, job_id: str, folder: Path) -> None:
+        self.job_id = job_id
+        self.paths = type("Paths", (), {"result_pickle": folder / f"{job_id}_result.pkl"})()
+
+
+def test_a_task_that_squeue_still_holds_has_not_ended_whatever_sacct_says(tmp_path, monkeypatch):
+    # After a task of an array is cancelled, sacct can show another task, still pending, as
+    # CANCELLED through their shared pending record; the controller (squeue) knows better.
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import reproduce
+
+    sacct, squeue = tmp_path / "sacct.txt", tmp_path / "squeue.txt"
+    commands = stand_ins(tmp_path, sacct=f"/bin/cat {sacct}", squeue=f"/bin/cat {squeue}", srun="exit 0")
+    monkeypatch.setenv("PATH", commands["PATH"])  # srun: submitit looks for it
+    launcher = reproduce.SubmititLauncher(tmp_path / "submitit", "slurm", None, 60, 1)
+    jobs = [StandInJob(f"7_{i}", tmp_path) for i in range(3)]
+    readings = [  # (sacct, squeue) per poll
+        ("7_[0,2]|CANCELLED by 0\n7_1|RUNNING\n", "7_0|PENDING\n7_1|RUNNING\n"),
+        ("7_[0,2]|CANCELLED by 0\n7_1|RUNNING\n", "7_0|PENDING\n7_1|RUNNING\n"),
+        ("7_0|RUNNING\n7_1|COMPLETED\n7_2|CANCELLED by 0\n", "7_0|RUNNING\n"),
+        ("7_0|RUNNING\n7_1|COMPLETED\n7_2|CANCELLED by 0\n", "7_0|RUNNING\n"),
+        ("7_0|COMPLETED\n7_1|COMPLETED\n7_2|CANCELLED by 0\n", "7_0|COMPLETING\n"),
+        ("7_0|COMPLETED\n7_1|COMPLETED\n7_2|CANCELLED by 0\n", ""),
+        ("7_0|COMPLETED\n7_1|COMPLETED\n7_2|CANCELLED by 0\n", ""),
+    ]
+    done = []
+    for accounting, queue in readings:
+        sacct.write_text(accounting)
+        squeue.write_text(queue)
+        launcher.refresh(jobs)
+        done.append([launcher.done(job) for job in jobs])
+    assert done == [[False, False, False], [False, False, True], [False, False, True], [False, True, True],
+                    [False, True, True], [False, True, True], [True, True, True]]  # ended: twice in a row
+    log = (tmp_path / "submitit" / "slurm_states.log").read_text().splitlines()
+    assert [line.split(" ", 2)[2] for line in log if " 7_0 " in line] == [
+        "7_0 sacct CANCELLED squeue PENDING", "7_0 sacct RUNNING squeue RUNNING",
+        "7_0 sacct COMPLETED squeue COMPLETING", "7_0 sacct COMPLETED squeue -"]
