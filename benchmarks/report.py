@@ -9,7 +9,10 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     aggregate.md          per env and method: seeds, IQM and mean of the score with 95% CIs, final eval
     claims.md             each paper claim, what we measured with its CI, and a verdict
     seeds.md              per env: each method's per-seed scores, IQM [95% CI] and P(method > PS)
-    learning_curves.png   per env: IQM over seeds at each eval step with a 95% CI band, one line per method
+    methods.md            per env: each method's IQM, P(> PS) and P(> NPS), trainable parameters, final
+                          entropy and training hours (grids run since the cells record their training time)
+    learning_curves.png   per env: IQM over seeds at each eval step with a 95% CI band, one line per method,
+                          the switch dotted, other code's MAPPO levels as stars where the budget reaches them
     aggregate_scores.png  per env: IQM and mean of the score with 95% CIs
     params_vs_agents.png  trainable actor parameters against the number of agents (paper Fig. 3)
     training_sps.png      median training env steps per second of each method
@@ -279,6 +282,31 @@ def rows_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], head
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
+def methods_table(runs: list[Run], agg: dict, reps: int) -> str:
+    """Per env, every method: seeds, IQM [95% CI], P(method > PS) and P(method > NPS) with CIs, trainable
+    actor parameters, the policy entropy at the last eval and the hours its cells spent training
+    (rollouts and updates, summed over seeds; a paired LoRA cell's base run counts under PS). Empty
+    unless the cells recorded their training time (`train_s`)."""
+    if not any("train_s" in r.meta for r in runs):
+        return ""
+    by_key = scores(runs)
+    lines = ["| algo / env | method | seeds | IQM score [95% CI] | P(method > PS) | P(method > NPS) | "
+             "trainable actor params | final entropy | training h |", "|---|---|---:|---|---|---|---:|---:|---:|"]
+    for key, by_method in sorted(by_key.items()):
+        digits = 2 if max(abs(agg[key][m]["iqm"][0]) for m in by_method) < 10 else 0
+        for method, values in by_method.items():
+            group = [r for r in runs if (r.algo, r.env, r.method) == (*key, method)]
+            vs = [fmt(improvement(values, by_method[base], reps)) if base in by_method and base != method else ""
+                  for base in ("ps", "nps")]
+            params = {r.meta.get("actor_trainable") for r in group} - {None}
+            entropy = [r.meta["entropy"][-1][1] for r in group if r.meta.get("entropy")]
+            hours = sum(r.meta.get("train_s") or 0 for r in group) / 3600
+            lines.append(f"| {key[0]} / {key[1]} | {method} | {len(values)} | {fmt(agg[key][method]['iqm'], digits)} | "
+                         f"{vs[0]} | {vs[1]} | {', '.join(f'{p:,.0f}' for p in sorted(params))} | "
+                         f"{f'{np.mean(entropy):.2f}' if entropy else ''} | {hours:.1f} |")
+    return "\n".join(lines)
+
+
 def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None:
     """The policy entropy (`losses/entropy`) at each eval, mean over seeds, per env: PS and phase-2 rows."""
     keys = sorted({(r.algo, r.env) for r in runs if r.method in methods and r.meta.get("entropy")})
@@ -323,6 +351,8 @@ def make_tables(runs: list[Run], reps: int, ablations: dict[str, dict]) -> tuple
     methods = {m: m for m in dict.fromkeys(r.method for r in runs) if m != "ps"}
     if seeds := rows_table(runs, agg, reps, methods, header="method", ps_label="ps"):
         tables["seeds.md"] = seeds
+    if rows := methods_table(runs, agg, reps):
+        tables["methods.md"] = rows
     if phase2 := rows_table(runs, agg, reps, ablations["phase2"]):
         tables["phase2.md"] = phase2
     switches = {f"PS+LoRA, switch at {s}": m for s, m in ablations["switch"].items()}
@@ -394,14 +424,31 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+# Levels that other code reaches with MAPPO and its own settings (../shared/REFERENCE.md sections 6-7),
+# drawn beside a grid's curves where its budget reaches them: a level to expect, not the same experiment.
+REFERENCE_POINTS = {
+    "walker3x2": ("HARL's MAPPO on Walker 2x3, its tuned config", [(1e6, 1650), (5e6, 3600), (10e6, 5000)]),
+    "MMM2": ("MAPPO on SC2's MMM2 (Yu et al. 2022)", [(10e6, 0.90)]),
+}
+
+
 def plot_curves(runs: list[Run], reps: int, path: Path) -> Path:
+    """IQM curves per env with 95% CI bands; a dotted line at each method's switch step, and the
+    `REFERENCE_POINTS` that fall within the steps of the panel."""
     plt = _pyplot()
     curve = curves(runs, reps)
     fig, axes = _panels(plt, len(curve))
     for ax, ((algo, env), by_method) in zip(axes, sorted(curve.items()), strict=True):
+        last = max(steps[-1] for steps, *_ in by_method.values())
         for method, (steps, iqm, lo, hi) in by_method.items():
             (line,) = ax.plot(steps / 1e3, iqm, label=method)
             ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
+            switch = {r.meta.get("switch_step") for r in runs if (r.algo, r.env, r.method) == (algo, env, method)}
+            if len(switch) == 1 and (step := switch.pop()):
+                ax.axvline(step / 1e3, color=line.get_color(), ls=":", lw=1)
+        label, points = REFERENCE_POINTS.get(env, ("", []))
+        if points := [(x, y) for x, y in points if x <= last * 1.05]:
+            ax.plot([x / 1e3 for x, _ in points], [y for _, y in points], "k*", ms=9, label=label)
         metric = runs[[r.env for r in runs].index(env)].meta["metric"].replace("_", " ")
         ax.set(title=f"{env} ({algo})", xlabel="env steps (k)", ylabel=f"greedy eval {metric} (IQM, 95% CI)")
         ax.grid(alpha=0.3)

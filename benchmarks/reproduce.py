@@ -286,12 +286,14 @@ def write_results(cell: GridCell) -> None:
                if r.get("eval/episodic_return") and r.get("losses/entropy")]  # at each eval
     sps = [float(r["charts/SPS"]) for r in rows if r.get("charts/SPS")]
     trainable = [float(r["params/actor_trainable"]) for r in rows if r.get("params/actor_trainable")]
+    train_s = sum(float(r["time/rollout_s"]) + float(r["time/update_s"]) for r in rows if r.get("time/update_s"))
     meta = {"algo": cell.algo, "env": cell.env, "method": cell.method, "seed": cell.seed, "budget": cell.budget,
             "eval_interval": cell.eval_interval, "metric": metric(cell.env), "switch_step": offset or None,
             "entropy": sorted(entropy),
             "n_agents": len(envs.make_env(cell.env).possible_agents),
             "actor_trainable": trainable[-1] if trainable else None,
-            "median_sps": statistics.median(sps) if sps else None}
+            "median_sps": statistics.median(sps) if sps else None,
+            "train_s": train_s}  # rollouts and updates of this cell (its base run's not counted), evals not
     (cell.path / "cell.json").write_text(json.dumps(meta, indent=1))
 
 

@@ -4,6 +4,7 @@ to rliable's, figures, claims), the Slurm path through submitit's local executor
 import json
 import shutil
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -43,6 +44,7 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
                                                        ["| mappo / halfcheetah2x3", "ps+lora"]]
     assert all(len(row.split(" | ")[2].split(", ")) == 2 for row in seeds)
     assert "| 3m | " in (out / "inference.md").read_text()
+    assert lora["train_s"] > 0 and "| mappo / 3m | ps+lora | 2 |" in (out / "methods.md").read_text()
 
     logs = {p: p.stat().st_mtime for p in runs.glob("*.log")}
     (out / "claims.md").unlink()
@@ -159,6 +161,24 @@ def test_claims_compare_lora_with_mtl_and_seps_with_seps_lora():
     assert all(r.endswith("| too few seeds (2) |") for r in rows[2:]) and len(rows) > 2
 
 
+def test_methods_table_compares_every_method_with_ps_and_nps_and_sums_training_hours():
+    base = np.array([10.0, 11, 12, 13, 14])
+    offsets, params = {"ps": 0, "ps+lora": 100, "nps": 50}, {"ps": 300, "ps+lora": 420, "nps": 900}
+    runs = [report.Run("mappo", "walker3x2", method, seed, np.arange(4), np.full(4, value + offset),
+                       {"actor_trainable": params[method], "train_s": 720.0 * (seed + 1),
+                        "entropy": [[3, 1.0 + seed], [4, 2.0 + seed]]})
+            for method, offset in offsets.items() for seed, value in enumerate(base)]
+    rows = report.methods_table(runs, report.aggregate(runs, 500), 500).splitlines()[2:]
+    cells = {row.split(" | ")[1]: row.strip("| ").split(" | ") for row in rows}
+    assert list(cells) == ["ps", "ps+lora", "nps"]
+    assert cells["ps"][4:6] == ["", "0.00 [0.00, 0.00]"] and cells["nps"][4:6] == ["1.00 [1.00, 1.00]", ""]
+    assert cells["ps+lora"][4:6] == ["1.00 [1.00, 1.00]", "1.00 [1.00, 1.00]"]
+    assert [c[2] for c in cells.values()] == ["5", "5", "5"] and cells["ps+lora"][6] == "420"
+    assert cells["ps"][7] == "4.00"  # the last eval's entropy, mean over seeds 0..4: 2, 3, 4, 5, 6
+    assert cells["nps"][8] == f"{720 * 15 / 3600:.1f}"  # 720 s times 1 + 2 + ... + 5, in hours
+    assert report.methods_table([replace(r, meta={}) for r in runs], report.aggregate(runs, 500), 500) == ""
+
+
 def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
     scores = np.array([357.0, 442.1, 292.8, 544.2, 352.5])  # one score per seed
     runs = [report.Run("mappo", "walker3x2", "ps", seed, np.arange(4), np.full(4, value), {})
@@ -253,7 +273,7 @@ def test_report_check_finds_a_stale_table(smoke_grid, tmp_path):
     _, out = smoke_grid
     folder = tmp_path / "smoke"
     folder.mkdir()
-    for name in (report.RECORD, "aggregate.md", "claims.md", "seeds.md"):
+    for name in (report.RECORD, "aggregate.md", "claims.md", "seeds.md", "methods.md"):
         shutil.copy(out / name, folder / name)
     assert report.stale_tables(tmp_path) == []
     text = (folder / "claims.md").read_text()
