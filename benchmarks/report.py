@@ -18,6 +18,8 @@ policy figures, one PS+LoRA checkpoint per env). Writes to the output folder:
     training_sps.png      median training env steps per second of each method
     inference_ms.png      actor inference per env step (8 envs): PS, NPS, PS+LoRA with adapters, merged
     ablation_*.png        score against rank / switch point / adapted layers / phase-2 options, where the grid has them
+    beyond.md             the options beyond the paper on top of PS+LoRA: scores, P(> PS+LoRA), P(> PS),
+                          parameters, update time over PS+LoRA's (where run: the beyond grid)
     phase2.md             the phase-2 ablation: per-seed scores, IQM, P(row > PS), final entropy (where run)
     switch.md             the same for the switch points (where run: the switch and decisive grids)
     phase2_entropy.png    the policy entropy at each eval, PS against the phase-2 and switch rows (where run)
@@ -250,6 +252,10 @@ def claims(runs: list[Run], agg: dict, reps: int, ablations: dict[str, dict]) ->
             compare(f"auto is as good as the best fixed switch ({best})", key, [(switches["auto"], best)], close)
         others = [m for m in ablations["layers"].values() if m != "ps+lora"]
         compare("all-layer placement is best", key, [("ps+lora", m) for m in others], beats)
+        for label, method in ablations.get("beyond", {}).items():
+            if method != "lora-authors":
+                compare(f"{label} beats PS+LoRA (this package's question, not the paper's)", key,
+                        [(method, "lora-authors")], beats)
     if len(lines) == 2:
         lines.append("| (no claim has both of its methods in these results) | | | |")
     return "\n".join(lines)
@@ -307,6 +313,38 @@ def methods_table(runs: list[Run], agg: dict, reps: int) -> str:
     return "\n".join(lines)
 
 
+def median_meta(runs: list[Run], row: tuple[str, str, str], field: str) -> float | None:
+    """The median of a `cell.json` field over the seeds of one (algo, env, method), or None."""
+    values = [r.meta[field] for r in runs if (r.algo, r.env, r.method) == row and r.meta.get(field)]
+    return float(np.median(values)) if values else None
+
+
+def beyond_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], lora: str = "lora-authors") -> str:
+    """The options beyond the paper (`{label: method}`; PS+LoRA's own row may be among them), each on top
+    of PS+LoRA (`lora`): per env, PS, PS+LoRA and each option with its per-seed scores, IQM [95% CI],
+    P(option > PS+LoRA) and P(option > PS) with CIs, trainable actor parameters, and the median update
+    time per iteration over PS+LoRA's."""
+    by_key = scores(runs)
+    lines = ["| algo / env | row | seeds' scores | IQM score [95% CI] | P(row > PS+LoRA) | P(row > PS) | "
+             "trainable actor params | update time / PS+LoRA's |", "|---|---|---|---|---|---|---:|---:|"]
+    for key, by_method in sorted(by_key.items()):
+        present = [(label, m) for label, m in rows.items() if m in by_method and m != lora]
+        if not present or lora not in by_method or "ps" not in by_method:
+            continue
+        digits = 2 if max(abs(agg[key][m]["iqm"][0]) for m in by_method) < 10 else 0
+        base_update = median_meta(runs, (*key, lora), "median_update_s")
+        for label, method in [("PS continued", "ps"), ("PS+LoRA", lora), *present]:
+            seeds = ", ".join(f"{v:.{digits}f}" for v in by_method[method])
+            vs = [fmt(improvement(by_method[method], by_method[b], reps)) if method not in (b, "ps") else ""
+                  for b in (lora, "ps")]
+            params = median_meta(runs, (*key, method), "actor_trainable")
+            update = median_meta(runs, (*key, method), "median_update_s")
+            ratio = f"{update / base_update:.2f}x" if update and base_update and method != "ps" else ""
+            lines.append(f"| {key[0]} / {key[1]} | {label} | {seeds} | {fmt(agg[key][method]['iqm'], digits)} | "
+                         f"{vs[0]} | {vs[1]} | {f'{params:,.0f}' if params else ''} | {ratio} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None:
     """The policy entropy (`losses/entropy`) at each eval, mean over seeds, per env: PS and phase-2 rows."""
     keys = sorted({(r.algo, r.env) for r in runs if r.method in methods and r.meta.get("entropy")})
@@ -353,6 +391,8 @@ def make_tables(runs: list[Run], reps: int, ablations: dict[str, dict]) -> tuple
         tables["seeds.md"] = seeds
     if rows := methods_table(runs, agg, reps):
         tables["methods.md"] = rows
+    if beyond := beyond_table(runs, agg, reps, ablations.get("beyond", {})):
+        tables["beyond.md"] = beyond
     if phase2 := rows_table(runs, agg, reps, ablations["phase2"]):
         tables["phase2.md"] = phase2
     switches = {f"PS+LoRA, switch at {s}": m for s, m in ablations["switch"].items()}
@@ -562,7 +602,8 @@ def plot_inference(env_names: list[str], path: Path, rounds: int = 3) -> tuple[P
     return figure, table.rstrip("\n")
 
 
-ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers", "phase-2 parameterisation")
+ABLATION_LABELS = ("adapter rank r", "switch (fraction of the budget)", "adapted layers", "phase-2 parameterisation",
+                   "option beyond the paper")
 
 
 def plot_ablation(agg: dict, xs: list, names: list[str], label: str, path: Path, log_x: bool = False) -> Path | None:

@@ -151,7 +151,10 @@ ALL_METHODS: dict[str, Method] = {
     **{name: Method(("--rank", "8", "--lora-layers", *layers), base="ps") for name, layers in LAYER_FLAGS.items()},
     "ps-pilot": Method(("--rank", "0"), budget=0.25),  # a quarter of the budget, to see that PS learns at all
 }
-ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS, "phase2": PHASE2}
+BEYOND = {"PS+LoRA": "lora-authors", "alternate, K = 10": "lora-alternate", "bias and LayerNorm deltas": "lora-bias",
+          "critic adapters, frozen critic": "lora-critic-frozen",
+          "critic adapters, trained critic": "lora-critic-trained", "adaptive rank, mean 4": "lora-adaptive-rank"}
+ABLATIONS = {"ranks": RANKS, "switch": SWITCHES, "layers": LAYERS, "phase2": PHASE2, "beyond": BEYOND}
 EVALS_PER_RUN = 20
 EVAL_EPISODES = {True: 10, False: 32}  # by envs.is_mamujoco, as in the paper's tables
 # Training SPS of MAPPO PS on one thread at the scripts' defaults. Remeasured on 2026-12-21 (2-core AMD
@@ -286,14 +289,16 @@ def write_results(cell: GridCell) -> None:
                if r.get("eval/episodic_return") and r.get("losses/entropy")]  # at each eval
     sps = [float(r["charts/SPS"]) for r in rows if r.get("charts/SPS")]
     trainable = [float(r["params/actor_trainable"]) for r in rows if r.get("params/actor_trainable")]
-    train_s = sum(float(r["time/rollout_s"]) + float(r["time/update_s"]) for r in rows if r.get("time/update_s"))
+    update_s = [float(r["time/update_s"]) for r in rows if r.get("time/update_s")]
+    train_s = sum(float(r["time/rollout_s"]) for r in rows if r.get("time/rollout_s")) + sum(update_s)
     meta = {"algo": cell.algo, "env": cell.env, "method": cell.method, "seed": cell.seed, "budget": cell.budget,
             "eval_interval": cell.eval_interval, "metric": metric(cell.env), "switch_step": offset or None,
             "entropy": sorted(entropy),
             "n_agents": len(envs.make_env(cell.env).possible_agents),
             "actor_trainable": trainable[-1] if trainable else None,
             "median_sps": statistics.median(sps) if sps else None,
-            "train_s": train_s}  # rollouts and updates of this cell (its base run's not counted), evals not
+            "train_s": train_s,  # rollouts and updates of this cell (its base run's not counted), evals not
+            "median_update_s": statistics.median(update_s) if update_s else None}  # per iteration
     (cell.path / "cell.json").write_text(json.dumps(meta, indent=1))
 
 

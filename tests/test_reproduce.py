@@ -179,6 +179,28 @@ def test_methods_table_compares_every_method_with_ps_and_nps_and_sums_training_h
     assert report.methods_table([replace(r, meta={}) for r in runs], report.aggregate(runs, 500), 500) == ""
 
 
+def test_beyond_table_and_claims_put_each_option_against_ps_lora_and_ps():
+    base = np.array([10.0, 11, 12, 13, 14])
+    rows = {"ps": (0, 300, 1.0), "lora-authors": (100, 400, 0.5), "lora-bias": (200, 450, 0.6),
+            "lora-alternate": (-100, 400, 0.75)}  # method: (score offset, trainable params, update s)
+    runs = [report.Run("mappo", "3s5z", method, seed, np.arange(4), np.full(4, value + offset),
+                       {"actor_trainable": params, "median_update_s": update})
+            for method, (offset, params, update) in rows.items() for seed, value in enumerate(base)]
+    agg = report.aggregate(runs, 500)
+    table = report.beyond_table(runs, agg, 500, reproduce.BEYOND).splitlines()[2:]
+    cells = [[c.strip() for c in row.split("|")[1:-1]] for row in table]
+    assert [c[1] for c in cells] == ["PS continued", "PS+LoRA", "alternate, K = 10", "bias and LayerNorm deltas"]
+    assert cells[0][4:] == ["", "", "300", ""] and cells[1][4:] == ["", "1.00 [1.00, 1.00]", "400", "1.00x"]
+    assert cells[2][4:] == ["0.00 [0.00, 0.00]", "0.00 [0.00, 0.00]", "400", "1.50x"]
+    assert cells[3][4:] == ["1.00 [1.00, 1.00]", "1.00 [1.00, 1.00]", "450", "1.20x"]
+    claims = report.claims(runs, agg, 500, reproduce.ABLATIONS).splitlines()
+    bias, = [r for r in claims if r.startswith("| bias and LayerNorm deltas beats PS+LoRA (this package's")]
+    alternate, = [r for r in claims if r.startswith("| alternate, K = 10 beats PS+LoRA")]
+    assert bias.endswith("| reproduced |") and alternate.endswith("| not reproduced |")
+    assert not [r for r in claims if r.startswith("| PS+LoRA beats PS+LoRA")]
+    assert report.beyond_table([r for r in runs if r.method != "lora-authors"], agg, 500, reproduce.BEYOND) == ""
+
+
 def test_confidence_intervals_do_not_depend_on_numpy_global_random_state():
     scores = np.array([357.0, 442.1, 292.8, 544.2, 352.5])  # one score per seed
     runs = [report.Run("mappo", "walker3x2", "ps", seed, np.arange(4), np.full(4, value), {})
