@@ -57,6 +57,27 @@ def test_observations_equal_gymnasium_robotics(name: str, agent_obsk: int) -> No
             ref_obs, _ = ref.reset(seed=t)
 
 
+def test_walker_without_the_roots_observations_as_the_authors_build_them() -> None:
+    """`global_categories=()` (benchmarks/paper_gap.py's authors-obs): gymnasium-robotics' observations
+    without the root's 2 positions and 3 velocities, which every agent sees by default."""
+    ours = mamujoco_env("walker3x2", agent_id=False, global_categories=())
+    ref = MultiAgentMujocoEnv(*parse_name("walker3x2"), agent_obsk=1, agent_factorization=walker3x2_factorization(),
+                              global_categories=())
+    default = mamujoco_env("walker3x2", agent_id=False)
+    obs, ref_obs, full = ours.reset(seed=3)[0], ref.reset(seed=3)[0], default.reset(seed=3)[0]
+    rng = np.random.default_rng(0)
+    for t in range(50):
+        for agent in ours.possible_agents:
+            np.testing.assert_array_equal(obs[agent], ref_obs[agent], err_msg=f"{agent} step {t}")
+            assert len(full[agent]) - len(obs[agent]) == 5
+            root = np.concatenate([default._env.data.qpos[1:3], default._env.data.qvel[:3]])
+            np.testing.assert_array_equal(np.sort(full[agent]), np.sort(np.concatenate([obs[agent], root])))
+        actions = random_actions(ours, rng)
+        obs, ref_obs, full = (env.step(actions)[0] for env in (ours, ref, default))
+        if not ours.agents:
+            break
+
+
 def test_walker_state_clips_qvel_but_local_obs_do_not() -> None:
     """The documented Walker2d difference: state() clips qvel to +-10, agents see the raw qvel."""
     env = mamujoco_env("walker3x2", agent_id=False)
