@@ -93,6 +93,7 @@ from grid import DEFAULT_BUDGET, METHODS, Cell, Method, metric  # noqa: E402
 from report import identity, score  # noqa: E402  (benchmarks/report.py; matplotlib loads only when used)
 
 import envs  # noqa: E402
+from sb3_lorasa.checkpoints import ENVS_FILE  # noqa: E402
 
 SCRIPT = Path(__file__).resolve()
 RANKS = {2: "ps+lora-r2", 4: "ps+lora-r4", 8: "ps+lora", 16: "ps+lora-r16", 32: "ps+lora-r32"}
@@ -325,6 +326,59 @@ def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
         family, algo, seed = family_of(r.env), f"{r.algo}_{r.method}", f"seed_{r.seed}"
         report.merge_into(record, {family: {r.env: {algo: {seed: merged[family][r.env][algo][seed]}}}})
     return runs, record
+
+
+# ---- A grid's unfinished cells, parked where they last (a new machine has no run folders) --------------
+def _left_behind(name: str) -> bool:
+    """The pickled envs (machine-bound, and not small) and tensorboard's events stay with the machine."""
+    return name == ENVS_FILE or name.startswith("events.out.tfevents")
+
+
+def _not_parked(folder: str, names: list[str]) -> list[str]:  # shutil.copytree's `ignore`
+    return [name for name in names if _left_behind(name)]
+
+
+def park(cells: list[GridCell], folder: Path) -> str:
+    """Copy to `folder/<cell>` what each unfinished cell needs to resume elsewhere, and each finished cell
+    that an unfinished LoRA cell starts from: its logs, its latest checkpoint and its kept switch
+    checkpoints, without the pickled envs (a resumed cell starts new episodes) and tensorboard events."""
+    unfinished = [c for c in cells if c.final() is None]
+    bases = {c.base for c in unfinished if c.base is not None}
+    parked = []
+    for cell in cells:
+        latest = cell.path / "checkpoints" / "latest"
+        if not latest.exists() or (cell.final() is not None and cell.path not in bases):
+            continue
+        tmp = folder / f".{cell.path.name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        (tmp / "checkpoints").mkdir(parents=True)
+        for path in cell.path.iterdir():
+            if path.is_file() and not _left_behind(path.name):
+                shutil.copy2(path, tmp / path.name)
+            elif path.is_dir() and path.name != "checkpoints":  # kept switch checkpoints
+                shutil.copytree(path, tmp / path.name, ignore=_not_parked)
+        name = Path(latest.read_text().strip()).name  # a running cell writes its next checkpoint beside it
+        shutil.copytree(cell.path / "checkpoints" / name, tmp / "checkpoints" / name, ignore=_not_parked)
+        (tmp / "checkpoints" / "latest").write_text(latest.read_text())
+        if (log := cell.runs_dir / f"{cell.path.name}.log").exists():
+            shutil.copy2(log, tmp / "cell.log")
+        shutil.rmtree(folder / cell.path.name, ignore_errors=True)
+        tmp.rename(folder / cell.path.name)
+        parked.append(f"{cell.path.name} at step {grid.latest_step(cell.path)}")
+    return f"parked {len(parked)} cells in {folder}" + "".join(f"\n  {line}" for line in parked)
+
+
+def restore(cells: list[GridCell], folder: Path) -> str:
+    """Copy each cell parked in `folder` into the runs folder, where the cell has no checkpoint yet."""
+    restored = []
+    for cell in cells:
+        source = folder / cell.path.name
+        if source.is_dir() and not (cell.path / "checkpoints" / "latest").exists():
+            shutil.copytree(source, cell.path, dirs_exist_ok=True, ignore=lambda _, names: ["cell.log"])
+            if (source / "cell.log").exists():
+                shutil.copy2(source / "cell.log", cell.runs_dir / f"{cell.path.name}.log")
+            restored.append(f"{cell.path.name} at step {grid.latest_step(cell.path)}")
+    return f"restored {len(restored)} cells from {folder}" + "".join(f"\n  {line}" for line in restored)
 
 
 def run_cell(cell: GridCell) -> bool:
@@ -599,6 +653,12 @@ def main() -> None:
                         help="a grid's published results (its runs.json and marl_eval.json, e.g. "
                         "docs/benchmarks/main): count the cells it has as finished, run the rest, and report both "
                         "(a grid split across machines or sessions, where only that folder travels)")
+    parser.add_argument("--park", type=Path, metavar="FOLDER",
+                        help="copy what the unfinished cells need to resume (logs, latest and switch checkpoints, "
+                        "not the pickled envs) to FOLDER/<cell>, and exit; safe while the grid runs")
+    parser.add_argument("--restore", type=Path, metavar="FOLDER",
+                        help="first copy the cells parked in FOLDER into the runs folder (where a cell has no "
+                        "checkpoint yet), then run as usual: a grid that spans machines resumes its cells")
     parser.add_argument("--plan", action="store_true", help="print the cells and the estimated wall time, run nothing")
     parser.add_argument("--plots-only", action="store_true", help="aggregate, draw and print claims from disk only")
     parser.add_argument("--no-policy-figures", action="store_true", help="skip the figures of one trained checkpoint")
@@ -634,6 +694,11 @@ def main() -> None:
     to_run = [c for c in cells if identity(c) not in done]
     if opts.reuse:
         print(f"{len(done)} cells reused from {opts.reuse}")
+    if opts.park:
+        print(park(cells, opts.park))
+        return
+    if opts.restore:
+        print(restore(cells, opts.restore))
     if opts.plan:
         print(plan(to_run, opts.workers))
         return

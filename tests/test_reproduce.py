@@ -83,6 +83,32 @@ def test_reuse_runs_only_the_cells_a_published_record_lacks(smoke_grid, tmp_path
     assert bad.returncode != 0 and "--reuse" in bad.stderr and "runs.json" in bad.stderr
 
 
+def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tmp_path):
+    """`--park` keeps what an unfinished cell needs (here a LoRA cell's base run, finished, with its
+    switch checkpoint), without the pickled envs; `--restore` on another runs folder brings it back,
+    so the LoRA cell runs from it and the base run does not run again."""
+    runs, _ = smoke_grid
+    here, parked, elsewhere = tmp_path / "here", tmp_path / "parked", tmp_path / "elsewhere"
+    shutil.copytree(runs, here)
+    base, lora = "3m__mappo__ps__1__1k", "3m__mappo__ps+lora__1__1k"
+    shutil.rmtree(here / lora)
+    small = ["--envs", "3m", "--methods", "ps", "ps+lora", "--seeds", "1", "--total-timesteps", "1200",
+             "--evals-per-run", "2", "--eval-episodes", "1",
+             "--extra-flags=--num-envs 2 --num-steps 100 --save-interval 1", "--no-policy-figures", "--reps", "200",
+             "--out", str(tmp_path / "out")]
+    done = reproduce_cli(*small, "--runs-dir", str(here), "--park", str(parked))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sorted(p.name for p in parked.iterdir()) == [base]  # the finished PS run of seed 2 is not needed
+    assert list((parked / base).glob("*switch_*/backbone.pt")) and (parked / base / "cell.log").exists()
+    assert not list(parked.rglob("envs.pkl")) and not list(parked.rglob("events.out.tfevents*"))
+    again = reproduce_cli(*small, "--runs-dir", str(elsewhere), "--restore", str(parked))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"restored 1 cells from {parked}" in again.stdout
+    assert (elsewhere / base / "progress.csv").read_text() == (parked / base / "progress.csv").read_text()  # not rerun
+    assert (elsewhere / f"{base}.log").read_text() == (parked / base / "cell.log").read_text()
+    assert (elsewhere / lora / "marl_eval.json").exists()
+
+
 def test_slurm_launcher_through_submitit_local_executor(tmp_path):
     runs = tmp_path / "runs"
     done = reproduce_cli("--envs", "3m", "--methods", "ps", "ps+lora", "--seeds", "3", "--total-timesteps", "800",
