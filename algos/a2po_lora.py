@@ -12,7 +12,8 @@ A2PO (Wang et al., ICLR 2023) is MAPPO with an agent-by-agent update; everything
 script's. `diff algos/mappo_lora.py algos/a2po_lora.py` shows exactly what A2PO changes.
 
 Implementation details (the numbers mark the code below):
- [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, input LayerNorm, orthogonal
+ [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, LayerNorm on the input and
+     after the GRU (`--layer-norm every-layer`: after every hidden layer too, as the authors' code), orthogonal
      init with gain 0.01 on the head; every layer is an `AgentLinear`, so PS / NPS / MTL are group
      tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id,
      padded with zeros to `--agent-id-width` (0: none). A PS backbone moves to another combat map
@@ -191,6 +192,8 @@ class Args:
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
+    layer_norm: Literal["input-gru", "every-layer"] = "input-gru"
+    """actor LayerNorms: on the input and after the GRU, or also after every hidden layer as the authors' code [1]"""
     squash_actions: bool = True
     """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
     # ---- Sharing / SePS [1] [12] ---------------------------------------------------------------------

@@ -8,7 +8,8 @@
     python algos/mappo_lora.py --env 8m --agent-id-width 8 --rank 8 --pretrained runs/<that run>  # 3m -> 8m [1]
 
 Implementation details (the numbers mark the code below):
- [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, input LayerNorm, orthogonal
+ [1] Actor fc1 -> fc2 -> fc3 -> GRU -> fc6 -> head, hidden 64, ReLU, LayerNorm on the input and
+     after the GRU (`--layer-norm every-layer`: after every hidden layer too, as the authors' code), orthogonal
      init with gain 0.01 on the head; every layer is an `AgentLinear`, so PS / NPS / MTL are group
      tables of the same layers (sb3_lorasa/networks.py). The actor appends a one-hot agent id,
      padded with zeros to `--agent-id-width` (0: none). A PS backbone moves to another combat map
@@ -86,8 +87,9 @@ configs), on purpose or untested; none of these was changed without a measuremen
    run, which the paper's PS+LoRA tables set to 0.05 on MMM2 and 3s5z_vs_3s6z (`--value-clip
    clip-coef`, with phase 2's own `--lora-clip-coef`, `--lora-ent-coef`, `--lora-update-epochs`
    and `--lora-critic-learning-rate`).
- - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer); an
-   MLP critic (theirs recurrent, like the actor).
+ - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer too:
+   `--layer-norm every-layer`, measured in docs/reproducing.md); an MLP critic (theirs recurrent, like
+   the actor).
  - Observations: gymnasium-robotics' defaults, whose local observations include the root's
    position and velocity (theirs omit them), on MuJoCo v5 (theirs v2 through mujoco-py).
  - Value normalisation: one running mean / variance for all agents, updated once per rollout
@@ -201,6 +203,8 @@ class Args:
     """length of the recurrent training chunks"""
     hidden_size: int = 64
     """width of actor and critic"""
+    layer_norm: Literal["input-gru", "every-layer"] = "input-gru"
+    """actor LayerNorms: on the input and after the GRU, or also after every hidden layer as the authors' code [1]"""
     squash_actions: bool = True
     """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
     # ---- Sharing / SePS [1] [12] ---------------------------------------------------------------------

@@ -239,6 +239,7 @@ def load_actor(checkpoint: str | Path) -> tuple[RecurrentActor, dict]:
         arch.get("clusters"),
         arch.get("squash_actions", True),
         arch.get("agent_id_width"),
+        arch.get("layer_norm", "input-gru"),
     )
     if adapters:
         load_lora_state_dict(actor, adapters)

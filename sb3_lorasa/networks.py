@@ -136,8 +136,11 @@ class RecurrentActor(nn.Module):
         clusters: Sequence[int] | None = None,
         squash: bool = True,
         id_width: int | None = None,
+        layer_norm: str = "input-gru",
     ) -> None:
         super().__init__()
+        if layer_norm not in ("input-gru", "every-layer"):
+            raise ValueError(f"layer_norm must be 'input-gru' or 'every-layer', got {layer_norm!r}")
         self.n_agents, self.action_dim, self.discrete = n_agents, action_dim, discrete
         self.squash = squash and not discrete
         self.hidden_size = hidden_size
@@ -152,6 +155,11 @@ class RecurrentActor(nn.Module):
         layer_init(self.gru.input_proj, 1.0)
         layer_init(self.gru.hidden_proj, 1.0)
         self.gru_norm = AgentLayerNorm(hidden_size, n_agents)
+        # "every-layer": also a LayerNorm after each hidden layer's ReLU, as the authors' actor has them
+        # (their lora_v3 mlp.py and rnn.py); the default keeps the input's and the GRU's only
+        self.hidden_norms = nn.ModuleDict(
+            {name: AgentLayerNorm(hidden_size, n_agents) for name in ("fc1", "fc2", "fc3", "fc6")}
+        ) if layer_norm == "every-layer" else None
         self.fc6 = layer_init(AgentLinear(hidden_size, hidden_size, n_agents, n_trunk, trunk_groups))
         if discrete:
             self.head = layer_init(AgentLinear(hidden_size, action_dim, n_agents, n_head, head_groups), gain=0.01)
@@ -211,16 +219,22 @@ class RecurrentActor(nn.Module):
         if major:
             x, hidden = x.permute(2, 0, 1, 3), hidden.transpose(0, 1)
         x = self.obs_norm(x, agents, major)
-        x = torch.relu(self.fc1(x, agents, major))
-        x = torch.relu(self.fc2(x, agents, major))
-        x = torch.relu(self.fc3(x, agents, major))
+        x = self.hidden_layer("fc1", x, agents, major)
+        x = self.hidden_layer("fc2", x, agents, major)
+        x = self.hidden_layer("fc3", x, agents, major)
         x, hidden = self.gru(x, hidden, episode_starts, agents, major)
-        x = torch.relu(self.fc6(self.gru_norm(x, agents, major), agents, major))
+        x = self.hidden_layer("fc6", self.gru_norm(x, agents, major), agents, major)
         out, log_std = (self.head(x, agents, major), None) if self.discrete else self.head(x, agents, major)
         if major:  # back to (T, B, N, ...)
             out, hidden = out.permute(1, 2, 0, 3).contiguous(), hidden.transpose(0, 1)
             log_std = None if log_std is None else log_std.permute(1, 2, 0, 3)
         return out, log_std, hidden
+
+
+    def hidden_layer(self, name: str, x: torch.Tensor, agents: torch.Tensor | None, major: bool) -> torch.Tensor:
+        """ReLU of the layer `name`, then its LayerNorm with `layer_norm="every-layer"`."""
+        x = torch.relu(getattr(self, name)(x, agents, major))
+        return x if self.hidden_norms is None else self.hidden_norms[name](x, agents, major)
 
 
 class Critic(nn.Module):

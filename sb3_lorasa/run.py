@@ -125,6 +125,7 @@ def make_actor(
         clusters,
         args.squash_actions,
         args.agent_id_width,
+        args.layer_norm,
     ).to(device).compile_update(args.compile)
 
 
@@ -138,6 +139,7 @@ def architecture(spec: EnvSpec, args: Any, clusters: list[int] | None) -> dict:
         "clusters": clusters,
         "squash_actions": args.squash_actions,
         "agent_id_width": spec.n_agents if args.agent_id_width is None else args.agent_id_width,
+        "layer_norm": args.layer_norm,
     }
 
 

@@ -1,5 +1,5 @@
 """The critic's forward equals its definition (`Critic.forward_by_definition`: `net(cat([state, one-hot id_i]))`
-for every agent i), values and gradients."""
+for every agent i), values and gradients; the actor's LayerNorm placements."""
 
 import pytest
 import torch
@@ -51,3 +51,48 @@ def test_critic_of_one_state_row():
     state = torch.randn(3, S, dtype=F64, generator=torch.Generator().manual_seed(2))
     torch.testing.assert_close(critic(state), critic.forward_by_definition(state), **VALUE_TOL)
     torch.testing.assert_close(critic(state[0]), critic.forward_by_definition(state[0]), **VALUE_TOL)
+
+
+# The actor: 7 layers of up to 3H + S + N terms each, LayerNorms between them; values below 50.
+ACTOR_TOL = sum_tolerance(terms=7 * (3 * H + S + N), magnitude=50.0, dtype=F64)
+
+
+def test_every_layer_norm_is_the_authors_placement_and_takes_bias_deltas():
+    """`layer_norm="every-layer"`: fc -> ReLU -> LayerNorm for fc1, fc2, fc3 and fc6, as the authors'
+    actor; the default has no such norms. With `add_lora(bias=True)` each of them gets per-agent deltas,
+    and merged equals unmerged."""
+    from sb3_lorasa.lora import add_lora, agent_norms, merge_lora
+    from sb3_lorasa.networks import RecurrentActor
+
+    torch.manual_seed(0)
+    actor = RecurrentActor(S, N, 3, discrete=False, hidden_size=H, layer_norm="every-layer").to(F64)
+    hidden = {f"hidden_norms.{name}" for name in ("fc1", "fc2", "fc3", "fc6")}
+    assert set(agent_norms(actor)) == {"obs_norm", "gru_norm", *hidden}
+    assert set(agent_norms(RecurrentActor(S, N, 3, discrete=False, hidden_size=H))) == {"obs_norm", "gru_norm"}
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    obs, h0, starts = torch.randn(5, 2, N, S, dtype=F64), torch.zeros(2, N, H, dtype=F64), torch.zeros(5, 2)
+
+    def norm(x, name):
+        m = agent_norms(actor)[name]
+        return torch.nn.functional.layer_norm(x, (H,), m.weight, m.bias, m.eps)
+
+    x = actor.obs_norm(torch.cat([obs, actor.agent_ids.expand(5, 2, N, N)], -1))
+    for name in ("fc1", "fc2", "fc3"):
+        x = norm(torch.relu(getattr(actor, name)(x)), f"hidden_norms.{name}")
+    x, _ = actor.gru(x, h0, starts)
+    x = norm(torch.relu(actor.fc6(actor.gru_norm(x))), "hidden_norms.fc6")
+    mean, _, _ = actor(obs, h0, starts)
+    torch.testing.assert_close(mean, actor.head(x)[0], **ACTOR_TOL)
+
+    add_lora(actor, 4, bias=True)
+    with torch.no_grad():
+        for name, p in actor.named_parameters():
+            if "lora" in name:
+                p.copy_(torch.randn_like(p) * 0.5)
+    assert all(m.adapted for m in agent_norms(actor).values())
+    unmerged, _, _ = actor(obs, h0, starts)
+    merged, _, _ = merge_lora(actor)(obs, h0, starts)
+    torch.testing.assert_close(merged, unmerged, **ACTOR_TOL)
+    assert (unmerged - mean).abs().max() > 1e-3  # the deltas act
