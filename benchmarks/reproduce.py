@@ -460,7 +460,7 @@ class SubmititLauncher(Launcher):
         self.ended_in: dict[str, int] = {}  # job id -> consecutive sacct calls that showed it ended
         self.seen: dict[str, tuple] = {}  # job id -> (sacct state, squeue state) last written to state_log
         self.state_log = Path(folder) / "slurm_states.log"
-        self.heard = time.monotonic()  # the last time sacct answered
+        self.heard = time.monotonic()  # the last time sacct and squeue answered
 
     def submit(self, cells: list[GridCell]) -> list:
         with self.executor.batch():  # one job array
