@@ -86,7 +86,8 @@ def test_reuse_runs_only_the_cells_a_published_record_lacks(smoke_grid, tmp_path
 def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tmp_path):
     """`--park` keeps what an unfinished cell needs (here a LoRA cell's base run, finished, with its
     switch checkpoint), without the pickled envs; `--restore` on another runs folder brings it back,
-    so the LoRA cell runs from it and the base run does not run again."""
+    so the base run counts as finished and the LoRA cell can start from it. (A run resumed without
+    envs.pkl: tests/test_pettingzoo_envs.py.)"""
     runs, _ = smoke_grid
     here, parked, elsewhere = tmp_path / "here", tmp_path / "parked", tmp_path / "elsewhere"
     shutil.copytree(runs, here)
@@ -101,12 +102,15 @@ def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tm
     assert sorted(p.name for p in parked.iterdir()) == [base]  # the finished PS run of seed 2 is not needed
     assert list((parked / base).glob("*switch_*/backbone.pt")) and (parked / base / "cell.log").exists()
     assert not list(parked.rglob("envs.pkl")) and not list(parked.rglob("events.out.tfevents*"))
-    again = reproduce_cli(*small, "--runs-dir", str(elsewhere), "--restore", str(parked))
+    again = reproduce_cli(*small, "--runs-dir", str(elsewhere), "--restore", str(parked), "--plan")
     assert again.returncode == 0, again.stderr[-3000:]
-    assert f"restored 1 cells from {parked}" in again.stdout
-    assert (elsewhere / base / "progress.csv").read_text() == (parked / base / "progress.csv").read_text()  # not rerun
+    assert f"restored 1 cells from {parked}" in again.stdout and "2 cells, 1 finished" in again.stdout
+    assert (elsewhere / base / "progress.csv").read_text() == (parked / base / "progress.csv").read_text()
     assert (elsewhere / f"{base}.log").read_text() == (parked / base / "cell.log").read_text()
-    assert (elsewhere / lora / "marl_eval.json").exists()
+    g = reproduce.Grid(["3m"], ["ps", "ps+lora"], [1], {"3m": 1200}, evals_per_run=2, eval_episodes=1,
+                       flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"])
+    cells = {c.path.name: c for c in reproduce.grid_cells(elsewhere, g)}
+    assert cells[base].final() is not None and cells[lora].start() is not None  # the LoRA cell can start at once
 
 
 def test_slurm_launcher_through_submitit_local_executor(tmp_path):
