@@ -340,8 +340,9 @@ def _not_parked(folder: str, names: list[str]) -> list[str]:  # shutil.copytree'
 
 def park(cells: list[GridCell], folder: Path) -> str:
     """Copy to `folder/<cell>` what each unfinished cell needs to resume elsewhere, and each finished cell
-    that an unfinished LoRA cell starts from: its logs, its latest checkpoint and its kept switch
-    checkpoints, without the pickled envs (a resumed cell starts new episodes) and tensorboard events."""
+    that an unfinished LoRA cell starts from: its progress CSVs and metadata, its latest checkpoint and
+    its kept switch checkpoints; not the pickled envs (a resumed cell starts new episodes), tensorboard's
+    events or the cell's console log (`<cell>.log`, megabytes on a long run)."""
     unfinished = [c for c in cells if c.final() is None]
     bases = {c.base for c in unfinished if c.base is not None}
     parked = []
@@ -360,8 +361,6 @@ def park(cells: list[GridCell], folder: Path) -> str:
         name = Path(latest.read_text().strip()).name  # a running cell writes its next checkpoint beside it
         shutil.copytree(cell.path / "checkpoints" / name, tmp / "checkpoints" / name, ignore=_not_parked)
         (tmp / "checkpoints" / "latest").write_text(latest.read_text())
-        if (log := cell.runs_dir / f"{cell.path.name}.log").exists():
-            shutil.copy2(log, tmp / "cell.log")
         shutil.rmtree(folder / cell.path.name, ignore_errors=True)
         tmp.rename(folder / cell.path.name)
         parked.append(f"{cell.path.name} at step {grid.latest_step(cell.path)}")
@@ -374,9 +373,7 @@ def restore(cells: list[GridCell], folder: Path) -> str:
     for cell in cells:
         source = folder / cell.path.name
         if source.is_dir() and not (cell.path / "checkpoints" / "latest").exists():
-            shutil.copytree(source, cell.path, dirs_exist_ok=True, ignore=lambda _, names: ["cell.log"])
-            if (source / "cell.log").exists():
-                shutil.copy2(source / "cell.log", cell.runs_dir / f"{cell.path.name}.log")
+            shutil.copytree(source, cell.path, dirs_exist_ok=True)
             restored.append(f"{cell.path.name} at step {grid.latest_step(cell.path)}")
     return f"restored {len(restored)} cells from {folder}" + "".join(f"\n  {line}" for line in restored)
 
@@ -654,8 +651,8 @@ def main() -> None:
                         "docs/benchmarks/main): count the cells it has as finished, run the rest, and report both "
                         "(a grid split across machines or sessions, where only that folder travels)")
     parser.add_argument("--park", type=Path, metavar="FOLDER",
-                        help="copy what the unfinished cells need to resume (logs, latest and switch checkpoints, "
-                        "not the pickled envs) to FOLDER/<cell>, and exit; safe while the grid runs")
+                        help="copy what the unfinished cells need to resume (progress CSVs, latest and switch "
+                        "checkpoints; not the pickled envs) to FOLDER/<cell>, and exit; safe while the grid runs")
     parser.add_argument("--restore", type=Path, metavar="FOLDER",
                         help="first copy the cells parked in FOLDER into the runs folder (where a cell has no "
                         "checkpoint yet), then run as usual: a grid that spans machines resumes its cells")

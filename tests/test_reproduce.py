@@ -100,13 +100,12 @@ def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tm
     done = reproduce_cli(*small, "--runs-dir", str(here), "--park", str(parked))
     assert done.returncode == 0, done.stderr[-3000:]
     assert sorted(p.name for p in parked.iterdir()) == [base]  # the finished PS run of seed 2 is not needed
-    assert list((parked / base).glob("*switch_*/backbone.pt")) and (parked / base / "cell.log").exists()
+    assert list((parked / base).glob("*switch_*/backbone.pt")) and (parked / base / "progress.csv").exists()
     assert not list(parked.rglob("envs.pkl")) and not list(parked.rglob("events.out.tfevents*"))
     again = reproduce_cli(*small, "--runs-dir", str(elsewhere), "--restore", str(parked), "--plan")
     assert again.returncode == 0, again.stderr[-3000:]
     assert f"restored 1 cells from {parked}" in again.stdout and "2 cells, 1 finished" in again.stdout
     assert (elsewhere / base / "progress.csv").read_text() == (parked / base / "progress.csv").read_text()
-    assert (elsewhere / f"{base}.log").read_text() == (parked / base / "cell.log").read_text()
     g = reproduce.Grid(["3m"], ["ps", "ps+lora"], [1], {"3m": 1200}, evals_per_run=2, eval_episodes=1,
                        flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"])
     cells = {c.path.name: c for c in reproduce.grid_cells(elsewhere, g)}
