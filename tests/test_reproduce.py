@@ -99,7 +99,7 @@ def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tm
              "--out", str(tmp_path / "out")]
     done = reproduce_cli(*small, "--runs-dir", str(here), "--park", str(parked))
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(p.name for p in parked.iterdir()) == [base]  # the finished PS run of seed 2 is not needed
+    assert sorted(p.name for p in parked.iterdir()) == [base]  # the missing LoRA cell needs its base run
     assert list((parked / base).glob("*switch_*/backbone.pt")) and (parked / base / "progress.csv").exists()
     assert not list(parked.rglob("envs.pkl")) and not list(parked.rglob("events.out.tfevents*"))
     again = reproduce_cli(*small, "--runs-dir", str(elsewhere), "--restore", str(parked), "--plan")
