@@ -343,12 +343,12 @@ def park(cells: list[GridCell], folder: Path) -> str:
     that an unfinished LoRA cell starts from: its progress CSVs and metadata, its latest checkpoint and
     its kept switch checkpoints; not the pickled envs (a resumed cell starts new episodes), tensorboard's
     events or the cell's console log (`<cell>.log`, megabytes on a long run)."""
-    unfinished = [c for c in cells if c.final() is None]
-    bases = {c.base for c in unfinished if c.base is not None}
+    unfinished = {c.path for c in cells if c.final() is None}
+    bases = {c.base for c in cells if c.path in unfinished and c.base is not None}
     parked = []
     for cell in cells:
         latest = cell.path / "checkpoints" / "latest"
-        if not latest.exists() or (cell.final() is not None and cell.path not in bases):
+        if not latest.exists() or (cell.path not in unfinished and cell.path not in bases):
             continue
         tmp = folder / f".{cell.path.name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
