@@ -189,6 +189,7 @@ class Grid:
     paired: bool = True  # False: a LoRA method runs as one script run, not from its base run's checkpoint
     method_seeds: dict[str, list[int]] = field(default_factory=dict)  # a method's own seeds (else `seeds`)
     env_methods: dict[str, list[str]] = field(default_factory=dict)  # an env's own methods (else `methods`)
+    env_flags: dict[str, list[str]] = field(default_factory=dict)  # an env's own flags, after `flags`
     switch: str | None = None  # "paper": LoRA methods without a switch of their own switch at the paper's step
 
 
@@ -224,6 +225,9 @@ GRIDS = {
                   {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
                   method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]},
                   env_methods={"walker3x2": ["ps", "ps+lora", "nps"], "MMM2": ["ps-pilot", "ps", "ps+lora"]},
+                  # MMM2's cells started (2026-12-21) before the preset took the authors' LayerNorms; they
+                  # keep the placement they started with, so that each PS+LoRA cell matches its PS run
+                  env_flags={"MMM2": ["--layer-norm", "input-gru"]},
                   switch="paper"),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
@@ -246,7 +250,8 @@ class GridCell(Cell):
         super().__init__(runs_dir, algo, env, method, seed, budget, g.env_methods.get(env, g.methods), methods,
                          eval_interval=max(budget // g.evals_per_run, 1))  # a pilot keeps the full runs' evals
         episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
-        self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
+        self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags,
+                      *g.env_flags.get(env, [])]
         self.runs_dir, self.grid = runs_dir, g
 
     def spec(self) -> dict:

@@ -2,8 +2,9 @@
 
 Agents are folded into SB3's env axis (`n_envs = num_envs * n_agents`), so SB3 stores
 observations, actions, rewards, values, log-probs and computes GAE for us. This subclass adds what
-MAPPO needs beside them (the global state, action masks, alive flags, the actor's hidden states and
-the critic's normalised predictions), the way sb3-contrib's `MaskableRolloutBuffer` adds masks.
+MAPPO needs beside them (the global state, action masks, alive flags, the hidden states of the actor
+and of a recurrent critic, the critic's normalised predictions), the way sb3-contrib's
+`MaskableRolloutBuffer` adds masks.
 
 SB3's `RolloutBuffer.get()` shuffles single time steps, which a recurrent policy cannot train on,
 so `recurrent_chunks` replaces it: it cuts the rollout into chunks of `chunk_len` steps, each
@@ -38,6 +39,7 @@ class RecurrentBatch(NamedTuple):
     index: torch.Tensor  # (B,): chunk ids, to look up per-chunk data the caller keeps (A2PO)
     agents: torch.Tensor | None = None  # the agents whose columns the batch holds (None: all N)
     old_log_probs_dims: torch.Tensor | None = None  # (L, B, N, A): continuous actions, per action dim
+    critic_hidden: torch.Tensor | None = None  # (B, N, H): a recurrent critic's state before the chunk
 
 
 class MultiAgentRolloutBuffer(RolloutBuffer):
@@ -70,6 +72,7 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         self.action_masks = np.ones((T, E, N, self.n_actions), np.float32) if self.n_actions else None
         self.hidden = np.zeros((T, E, N, self.hidden_size), np.float32)
         self.values_norm = np.zeros((T, E, N), np.float32)
+        self.critic_hidden: np.ndarray | None = None  # (T, E, N, H) once a recurrent critic's state is stored
         # continuous actions: the rollout's log-prob of each action dim (for a per-dimension PPO ratio)
         self.log_probs_dims = np.zeros((T, E, N, self.action_dims), np.float32) if self.action_dims else None
         self._chunks: tuple | None = None  # ((chunk_len, device), chunked fields) until the buffer changes
@@ -91,9 +94,11 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         action_masks: np.ndarray | None,
         hidden: torch.Tensor,
         log_probs_dims: torch.Tensor | None = None,
+        critic_hidden: torch.Tensor | None = None,
     ) -> None:
         """Store one vector step. Per-agent arrays (rewards included) are `(E, N, ...)`; `episode_starts` `(E,)`.
         `log_probs_dims` `(E, N, A)`: the log-prob of each action dim (continuous actions; else not kept).
+        `critic_hidden` `(E, N, H)`: a recurrent critic's state before this step.
         The critic's values come after the rollout, all steps at once: `set_values`."""
         pos, E, N = self.pos, self.num_envs, self.n_agents
         self._chunks = None
@@ -104,6 +109,10 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
         self.hidden[pos] = hidden.cpu().numpy()
         if log_probs_dims is not None:
             self.log_probs_dims[pos] = log_probs_dims.cpu().numpy()
+        if critic_hidden is not None:
+            if self.critic_hidden is None:
+                self.critic_hidden = np.zeros((self.buffer_size, *critic_hidden.shape), np.float32)
+            self.critic_hidden[pos] = critic_hidden.cpu().numpy()
         self.add(
             obs.reshape(E * N, -1),
             actions.reshape(E * N, -1),
@@ -115,7 +124,8 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
 
     def set_values(self, values_norm: torch.Tensor, values: torch.Tensor) -> None:
         """The critic's normalised and denormalised values of every stored step, `(T, E, N)` each:
-        one batched pass of the critic over `self.states` after the rollout, not one per step."""
+        one batched pass of the MLP critic over `self.states` after the rollout, not one per step (a
+        recurrent critic's come from the rollout's steps)."""
         self._chunks = None
         self.values_norm[:] = values_norm.cpu().numpy()
         self.values[:] = values.cpu().numpy().reshape(self.values.shape)
@@ -155,6 +165,8 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
             )
             chunks = {k: None if v is None else self.chunked(v, chunk_len, device) for k, v in fields.items()}
             chunks["hidden"] = self.chunked(self.hidden, chunk_len, device)[0]  # the state at each chunk's first step
+            chunks["critic_hidden"] = (None if self.critic_hidden is None
+                                       else self.chunked(self.critic_hidden, chunk_len, device)[0])
             self._chunks = (key, chunks)
         return self._chunks[1]
 
@@ -186,14 +198,14 @@ class MultiAgentRolloutBuffer(RolloutBuffer):
             agent_index = torch.as_tensor(np.asarray(agents, dtype=np.int64), device=device)
             shared = ("states", "episode_starts")  # (L, C, ...) without an agent axis; hidden is (C, N, H)
             fields = {
-                k: v if v is None or k in shared else v.index_select(1 if k == "hidden" else 2, agent_index)
+                k: v if v is None or k in shared else v.index_select(1 if k.endswith("hidden") else 2, agent_index)
                 for k, v in fields.items()
             }
         n_chunks = fields["obs"].shape[1]
         order = torch.randperm(n_chunks, generator=generator)
-        for idx in order.chunk(num_minibatches):
+        for idx in order.chunk(num_minibatches):  # hidden states are (C, N, H), every other field (L, C, ...)
             yield RecurrentBatch(
-                **{k: None if v is None else (v[idx] if k == "hidden" else v[:, idx]) for k, v in fields.items()},
+                **{k: None if v is None else v[idx] if k.endswith("hidden") else v[:, idx] for k, v in fields.items()},
                 index=idx,
                 agents=agent_index,
             )

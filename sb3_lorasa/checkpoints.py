@@ -210,8 +210,13 @@ def load_backbone(actor: torch.nn.Module, weights: dict, what: str) -> None:
         )
 
 
+# What a checkpoint written before an `arch` key existed was built with.
+OLD_ARCH = {"layer_norm": "input-gru", "critic": "mlp"}
+
+
 def check_compatible(meta: dict, expected: dict, what: str) -> None:
     """Refuse a checkpoint made for another env or architecture, naming the first difference."""
+    meta = {**OLD_ARCH, **meta}
     for key, value in expected.items():
         if key in meta and meta[key] != value:
             raise ConfigError(f"{what} does not match: {key} is {meta[key]!r} in the checkpoint, {value!r} here")

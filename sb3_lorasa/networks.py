@@ -301,6 +301,35 @@ class Critic(nn.Module):
         return self.net(rows).squeeze(-1)
 
 
+class RecurrentCritic(nn.Module):
+    """`--critic recurrent` (MAPPO): the authors' critic (their R_Critic: MLPBase, RNNLayer, v_out), the
+    actor's own layers on `[global state, one-hot agent id]`: LayerNorm -> fc1 -> fc2 -> fc3 -> GRU ->
+    fc6 -> value, LayerNorms per `layer_norm`, shared by all agents. Its last layer starts with gain 1
+    (the authors' v_out), not the policy head's 0.01.
+
+    Like the actor it carries a hidden state per env and agent, reset at episode starts, and trains on
+    the same chunks from the hidden state stored at rollout time."""
+
+    def __init__(self, state_dim: int, n_agents: int, hidden_size: int = 64, id_width: int | None = None,
+                 layer_norm: str = "input-gru") -> None:
+        super().__init__()
+        self.n_agents, self.state_dim, self.hidden_size = n_agents, state_dim, hidden_size
+        self.body = RecurrentActor(state_dim, n_agents, 1, discrete=True, hidden_size=hidden_size, id_width=id_width,
+                                   layer_norm=layer_norm)
+        layer_init(self.body.head, gain=1.0)
+
+    def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
+        return self.body.initial_state(batch, device)
+
+    def forward(self, state: torch.Tensor, hidden: torch.Tensor, episode_starts: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """state `(T, B, S)`, hidden `(B, N, H)`, episode_starts `(T, B)` -> (normalised values `(T, B, N)`,
+        hidden after the last step `(B, N, H)`)."""
+        rows = state.unsqueeze(-2).expand(*state.shape[:-1], self.n_agents, state.shape[-1])
+        values, _, hidden = self.body(rows, hidden, episode_starts)
+        return values.squeeze(-1), hidden
+
+
 class ValueNormalizer:
     """MAPPO's ValueNorm, on SB3's RunningMeanStd: the critic predicts normalised values; returns are
     normalised for its loss."""

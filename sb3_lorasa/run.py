@@ -140,6 +140,7 @@ def architecture(spec: EnvSpec, args: Any, clusters: list[int] | None) -> dict:
         "squash_actions": args.squash_actions,
         "agent_id_width": spec.n_agents if args.agent_id_width is None else args.agent_id_width,
         "layer_norm": args.layer_norm,
+        "critic": getattr(args, "critic", "mlp"),  # A2PO has the MLP critic only
     }
 
 
@@ -232,12 +233,14 @@ def save_training_state(
     envs_now: tuple[VecEnv, dict, np.ndarray, torch.Tensor, deque, deque],
     extra_rngs: dict[str, np.random.Generator] | None = None,
     switch_iteration: int | None = None,
+    critic_hidden: torch.Tensor | None = None,
 ) -> Path:
     """A checkpoint of everything `restore_training_state` reads back: the flags, provenance and
     architecture, the actor without its adapters (those go to adapters.pt in phase 2), the critic
     (with its adapters under --lora-critic), value normaliser, both optimisers, the counters (and
     the iteration phase 2 started at), the global RNG states and a script's own generators
-    (`extra_rngs`), and the envs as `start_envs` returns them, where they can be pickled."""
+    (`extra_rngs`), and the envs as `start_envs` returns them (with a recurrent critic's `critic_hidden`),
+    where they can be pickled."""
     backbone = {
         "algo": algo,
         "args": asdict(args),
@@ -275,6 +278,8 @@ def save_training_state(
             "recent_returns": recent_returns,
             "recent_wins": recent_wins,
         }
+        if critic_hidden is not None:
+            env_state["critic_hidden"] = critic_hidden.cpu().numpy()
     return save_checkpoint(run_dir, step, backbone, lora_state_dict(actor) if phase == 2 else None, env_state)
 
 

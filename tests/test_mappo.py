@@ -89,11 +89,16 @@ AUTHORS_PHASE2 = dict(lora_init="authors", lora_full_rank="narrow", ratio="per-d
 LORALIB_PHASE2 = dict(lora_init="peft", lora_full_rank="none")
 
 
-@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", LORALIB_PHASE2), ("walker3x2", AUTHORS_PHASE2)])
+AUTHORS_NETWORKS = dict(AUTHORS_PHASE2, critic="recurrent", layer_norm="every-layer")
+
+
+@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", LORALIB_PHASE2), ("walker3x2", AUTHORS_PHASE2),
+                                          ("walker3x2", AUTHORS_NETWORKS)])
 def test_resume_equals_straight_run(tmp_path, env, options):
     """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half).
-    On MaMuJoCo the envs are restored mid-episode from envs.pkl. With the authors' phase 2 the
-    std and the mean head hold full-rank deltas, and the ratio is per action dim."""
+    On MaMuJoCo the envs are restored mid-episode from envs.pkl, with a recurrent critic its hidden
+    state too. With the authors' phase 2 the std and the mean head hold full-rank deltas, and the
+    ratio is per action dim."""
     common = dict(rank=4, switch_step=400, **options)
     straight = mappo.main(quick_args(tmp_path, env, "straight", total_timesteps=1600, **common))
     first = mappo.main(quick_args(tmp_path, env, "halves", total_timesteps=800, **common))
@@ -106,7 +111,7 @@ def test_resume_equals_straight_run(tmp_path, env, options):
         for key, value in a[part].items():
             assert torch.equal(value, b[part][key]), (part, key)
     if env != COMBAT:  # walker's 3 actions < rank 4: the mean head is a narrow layer
-        assert ("delta" in a_adapters["head.mean"]) == (options is AUTHORS_PHASE2)
+        assert ("delta" in a_adapters["head.mean"]) == (options.get("lora_full_rank") == "narrow")
     for layer, entry in a_adapters.items():
         assert entry.keys() == b_adapters[layer].keys()
         for key, value in entry.items():
@@ -137,6 +142,7 @@ def test_eval_only_merges_adapters(tmp_path, capsys):
         (dict(num_steps=55), "multiple of --chunk-len"),
         (dict(lora_layers=("fc1", "fc9")), "--lora-layers: unknown ['fc9']"),
         (dict(env=COMBAT, ratio="per-dim"), "--ratio per-dim needs continuous actions"),
+        (dict(critic="recurrent", rank=4, lora_critic="frozen"), "--lora-critic adapts the MLP critic"),
     ],
 )
 def test_bad_flags_raise_config_error(tmp_path, overrides, message):

@@ -1,11 +1,15 @@
 """The critic's forward equals its definition (`Critic.forward_by_definition`: `net(cat([state, one-hot id_i]))`
-for every agent i), values and gradients; the actor's LayerNorm placements."""
+for every agent i), values and gradients; the actor's LayerNorm placements; the recurrent critic's values
+recomputed on the training chunks equal those of the rollout."""
 
+import numpy as np
 import pytest
 import torch
 from _tolerance import sum_tolerance
+from gymnasium import spaces
 
-from sb3_lorasa.networks import Critic
+from sb3_lorasa.buffer import MultiAgentRolloutBuffer
+from sb3_lorasa.networks import Critic, RecurrentCritic
 
 S, N, H = 11, 4, 16
 F64 = torch.float64
@@ -96,3 +100,38 @@ def test_every_layer_norm_is_the_authors_placement_and_takes_bias_deltas():
     merged, _, _ = merge_lora(actor)(obs, h0, starts)
     torch.testing.assert_close(merged, unmerged, **ACTOR_TOL)
     assert (unmerged - mean).abs().max() > 1e-3  # the deltas act
+
+
+@pytest.mark.parametrize("layer_norm", ["input-gru", "every-layer"])
+def test_recurrent_critic_on_the_chunks_gives_the_rollouts_values(layer_norm):
+    """`--critic recurrent`: stepped through a rollout with episode starts, storing its hidden state
+    before each step, then run on the buffer's training chunks from the stored states, the critic gives
+    every step the value it gave in the rollout, and hidden states enter only at the chunks' starts."""
+    torch.manual_seed(0)
+    T, E, L, D = 20, 3, 5, 2
+    critic = RecurrentCritic(S, N, H, layer_norm=layer_norm)
+    # the value layer starts with the authors' v_out gain, 1
+    assert float(torch.linalg.svdvals(critic.body.head.weight[0].detach()).max()) == pytest.approx(1.0)
+    buffer = MultiAgentRolloutBuffer(T, E, N, D, S, spaces.Discrete(3), H, 0.99, 0.95)
+    buffer.reset()
+    hidden, starts, values = critic.initial_state(E), np.ones(E, np.float32), []
+    rng = np.random.default_rng(0)
+    for _ in range(T):
+        state = rng.normal(size=(E, S)).astype(np.float32)
+        with torch.inference_mode():
+            value, new_hidden = critic(torch.tensor(state)[None], hidden, torch.tensor(starts)[None])
+        values.append(value[0])
+        buffer.add_step(np.zeros((E, N, D), np.float32), np.zeros((E, N), np.int64), np.zeros((E, N), np.float32),
+                        starts, torch.zeros(E, N), state, np.ones((E, N), np.float32), np.ones((E, N, 3), np.float32),
+                        torch.zeros(E, N, H), critic_hidden=hidden)  # fmt: skip
+        hidden, starts = new_hidden, (rng.random(E) < 0.15).astype(np.float32)
+    values = torch.stack(values)
+    buffer.set_values(values, values)
+    np.testing.assert_array_equal(buffer.critic_hidden[0], 0.0)  # the first step starts from zeros
+    for mb in buffer.recurrent_chunks(L, 2):
+        # each chunk starts from the state stored at its first step: (C, N, H) like the actor's
+        assert torch.equal(mb.critic_hidden, buffer.chunked(buffer.critic_hidden, L)[0][mb.index])
+        recomputed, _ = critic(mb.states, mb.critic_hidden, mb.episode_starts)
+        # one step at a time against one forward per chunk in float32: a step sums about S + N + 5 x H
+        # terms of size below 1, and the hidden state carries rounding over the chunk's L steps
+        torch.testing.assert_close(recomputed.detach(), mb.old_values_norm, **sum_tolerance(terms=L * (S + N + 5 * H)))

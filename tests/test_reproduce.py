@@ -353,8 +353,11 @@ def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
         assert base.keeps == [step] and (lora.switch, lora.base) == (step, base.path)
         first, keep, rest = grid.commands(base, tmp_path, base.extra)
         episodes = "10" if env == "walker3x2" else "32"
-        assert first[-8:] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset", "paper",
-                              "--total-timesteps", str(step)]
+        # MMM2's cells keep the LayerNorm placement they started with, the PS run and its PS+LoRA cell alike
+        pinned = ["--layer-norm", "input-gru"] if env == "MMM2" else []
+        assert first[-8 - len(pinned):] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset",
+                                            "paper", *pinned, "--total-timesteps", str(step)]
+        assert lora.extra == base.extra
         assert first[first.index("--rank") + 1] == "0" and keep == grid.KEEP_SWITCH  # PS, not the preset's rank
         assert rest[rest.index("--total-timesteps") + 1] == "12000000"
     # a smaller budget scales the paper's switch with it, to an eval step
