@@ -20,8 +20,10 @@ Implementation details (the numbers mark the code below):
      of the same sizes (`--max-allies` / `--max-enemies` pad the layout; sb3_lorasa/transfer.py):
      `--pretrained` of it gives each agent there a fresh adapter, `--eval-only --env` runs it zero-shot.
  [2] Centralised critic on [global state, one-hot agent id], shared by all agents, with value
-     normalisation (the critic predicts normalised values; GAE uses denormalised ones). It is an MLP
-     on the state, so a rollout's values come in one batched pass after the rollout.
+     normalisation (the critic predicts normalised values; GAE uses denormalised ones). By default an
+     MLP on the state, so a rollout's values come in one batched pass after the rollout; `--critic
+     recurrent` is the authors' critic, the actor's layers and GRU on the same input, whose values
+     come step by step with its hidden state and which trains on the actor's chunks.
  [3] Continuous actions: the paper code's head (its `gaussian_version: 3`). The mean comes from
      `head.mean`; the std is state-independent, std = 0.5 * sigmoid(p), one p per action dim
      (per group for NPS / MTL / SePS), starting at p = 1 (std 0.37). In phase 2 each agent gets a
@@ -110,7 +112,7 @@ from sb3_lorasa.distributions import action_distribution, action_log_probs, flat
 from sb3_lorasa.errors import ConfigError, NonFiniteLoss
 from sb3_lorasa.evaluation import evaluate
 from sb3_lorasa.lora import add_lora
-from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, ValueNormalizer, full_rank_layers
+from sb3_lorasa.networks import ACTOR_LAYERS, Critic, RecurrentActor, RecurrentCritic, ValueNormalizer, full_rank_layers
 from sb3_lorasa.presets import apply_preset, describe, preset_cli
 from sb3_lorasa.provenance import run_metadata, warn_version_changes
 from sb3_lorasa.run import (
@@ -194,6 +196,9 @@ class Args:
     """width of actor and critic"""
     layer_norm: Literal["input-gru", "every-layer"] = "input-gru"
     """actor LayerNorms: on the input and after the GRU, or also after every hidden layer as the authors' code [1]"""
+    critic: Literal["mlp", "recurrent"] = "mlp"
+    """mlp: LayerNorm and 2 layers on [state, id]; recurrent: the authors' critic, the actor's layers (its
+    --layer-norm) and GRU on [state, id], trained on the same chunks [2]"""
     squash_actions: bool = True
     """continuous actions: send tanh(u) rescaled to the env's bounds (else u clipped to them) [3]"""
     # ---- Sharing / SePS [1] [12] ---------------------------------------------------------------------
@@ -432,6 +437,8 @@ def resolve_args(args: Args, discrete: bool) -> Args:
             "can take the SVD form",
         ),
         (args.pretrained is not None or args.pretrained_critic == "transfer", "--pretrained-critic needs --pretrained"),
+        (args.critic == "mlp" or args.lora_critic == "none",
+         "--lora-critic adapts the MLP critic: not with --critic recurrent"),
         (
             not set(args.lora_layers) - set(ACTOR_LAYERS),
             f"--lora-layers: unknown {sorted(set(args.lora_layers) - set(ACTOR_LAYERS))}; "
@@ -616,7 +623,9 @@ def main(args: Args) -> Path:
     pretrained = load_checkpoint(args.pretrained)[0] if args.pretrained and not resumed else None
     clusters = find_clusters(args, resumed.backbone if resumed else pretrained)  # [12]
     actor = make_actor(spec, args, device, clusters)
-    critic = Critic(spec.state_dim, N, args.hidden_size, args.agent_id_width).to(device)
+    recurrent_critic = args.critic == "recurrent"  # [2]
+    critic = (RecurrentCritic(spec.state_dim, N, args.hidden_size, args.agent_id_width, args.layer_norm)
+              if recurrent_critic else Critic(spec.state_dim, N, args.hidden_size, args.agent_id_width)).to(device)
     value_norm = ValueNormalizer()
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -658,6 +667,11 @@ def main(args: Args) -> Path:
     vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins = start_envs(
         args, options, resumed.env_state if resumed else None, actor, device, iteration
     )
+    critic_hidden = None  # [2] the recurrent critic's state, carried like the actor's
+    if recurrent_critic:
+        saved = resumed.env_state if resumed else None
+        critic_hidden = (torch.as_tensor(saved["critic_hidden"], device=device) if saved is not None
+                         else critic.initial_state(E, device))
 
     def save(step: int) -> Path:
         envs_now = (vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins)
@@ -665,6 +679,7 @@ def main(args: Args) -> Path:
             run_dir, step, algo=ALGO, args=args, metadata=metadata, arch=arch, actor=actor, critic=critic,
             value_norm=value_norm, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer,
             phase=phase, iteration=iteration, evals=evals, envs_now=envs_now, extra_rngs={"order_rng": order_rng},
+            critic_hidden=critic_hidden,
             switch_iteration=switch_iteration,
         )
 
@@ -695,11 +710,17 @@ def main(args: Args) -> Path:
             # ---- Rollout [4] ----------------------------------------------------------------------------
             buffer.reset()
             finished_returns, finished_wins = [], []
+            step_values = []  # a recurrent critic's normalised values, step by step [2]
             for _ in range(T):
                 obs = torch.as_tensor(next_obs["obs"], device=device)
                 masks = next_obs.get("action_mask")
+                starts = torch.tensor(next_starts[None], device=device)
                 with torch.inference_mode():  # the actor forms its per-agent weights once per rollout
-                    out, log_std, new_hidden = actor(obs[None], hidden, torch.tensor(next_starts[None], device=device))
+                    out, log_std, new_hidden = actor(obs[None], hidden, starts)
+                    if recurrent_critic:
+                        state = torch.as_tensor(next_obs["state"], device=device)
+                        values_now, new_critic_hidden = critic(state[None], critic_hidden, starts)
+                        step_values.append(values_now[0])
                     actions, log_probs = sample_actions(  # the same draws as action_distribution's objects
                         out[0],
                         None if log_std is None else log_std[0],
@@ -711,7 +732,12 @@ def main(args: Args) -> Path:
                     if dones[e] and info.get("TimeLimit.truncated", False):  # [5] bootstrap at time limits
                         final_state = torch.as_tensor(info["terminal_observation"]["state"], device=device)
                         with torch.no_grad():
-                            final_value = value_norm.denormalize(critic(final_state)).cpu().numpy()
+                            if recurrent_critic:  # the final state continues the episode's critic state
+                                final_norm = critic(final_state[None, None], new_critic_hidden[e:e + 1],
+                                                    torch.zeros(1, 1, device=device))[0][0, 0]
+                            else:
+                                final_norm = critic(final_state)
+                            final_value = value_norm.denormalize(final_norm).cpu().numpy()
                         rewards[e] += args.gamma * final_value
                     if "episode" in info:
                         finished_returns.append(float(info["episode"]["r"]))
@@ -721,8 +747,11 @@ def main(args: Args) -> Path:
                     obs=next_obs["obs"], actions=actions.cpu().numpy(), rewards=rewards, episode_starts=next_starts,
                     log_probs=log_probs,
                     states=next_obs["state"], alive=next_obs["alive"], action_masks=masks, hidden=hidden,
+                    critic_hidden=critic_hidden,
                 )
                 next_obs, next_starts, hidden = step_obs, dones.astype(np.float32), new_hidden
+                if recurrent_critic:
+                    critic_hidden = new_critic_hidden
                 global_step += E
             recent_returns.extend(finished_returns)
             recent_wins.extend(finished_wins)
@@ -732,9 +761,15 @@ def main(args: Args) -> Path:
             # gamma (1 - s_t+1) V_t+1 - V_t, with s_t+1 SB3's episode start of step t+1 (after the last step:
             # the `dones` given here, next_starts), so no return crosses an episode's end.
             with torch.no_grad():  # [2] the critic's values of every step at once, then after the last step
-                values_norm = critic(torch.as_tensor(buffer.states, device=device))
+                last_state = torch.as_tensor(next_obs["state"], device=device)
+                if recurrent_critic:
+                    values_norm = torch.stack(step_values)
+                    last_starts = torch.tensor(next_starts[None], device=device)
+                    last_norm = critic(last_state[None], critic_hidden, last_starts)[0][0]
+                else:
+                    values_norm, last_norm = critic(torch.as_tensor(buffer.states, device=device)), critic(last_state)
                 buffer.set_values(values_norm, value_norm.denormalize(values_norm))
-                last_values = value_norm.denormalize(critic(torch.as_tensor(next_obs["state"], device=device)))
+                last_values = value_norm.denormalize(last_norm)
             buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
             rollout_s = time.perf_counter() - iteration_start
 
@@ -803,7 +838,8 @@ def main(args: Args) -> Path:
                         actor_loss = actor_loss + args.lora_orth_coef * orthogonality_penalty(actor, mb.agents)
                     # The critic fits this agent's returns in its turn: over a whole update every sample trains it
                     # --update-epochs times, as in MAPPO, and the same minibatches serve both losses.
-                    new_values = critic(mb.states, mb.agents)
+                    new_values = (critic(mb.states, mb.critic_hidden, mb.episode_starts, mb.agents)[0]
+                                  if recurrent_critic else critic(mb.states, mb.agents))
                     value_loss = masked_mean(
                         clipped_value_loss(new_values, mb.old_values_norm, value_norm.normalize(mb.returns),
                                            value_clip, args.huber_delta),

@@ -321,12 +321,13 @@ class RecurrentCritic(nn.Module):
     def initial_state(self, batch: int, device: torch.device | str = "cpu") -> torch.Tensor:
         return self.body.initial_state(batch, device)
 
-    def forward(self, state: torch.Tensor, hidden: torch.Tensor, episode_starts: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, state: torch.Tensor, hidden: torch.Tensor, episode_starts: torch.Tensor,
+                agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """state `(T, B, S)`, hidden `(B, N, H)`, episode_starts `(T, B)` -> (normalised values `(T, B, N)`,
-        hidden after the last step `(B, N, H)`)."""
-        rows = state.unsqueeze(-2).expand(*state.shape[:-1], self.n_agents, state.shape[-1])
-        values, _, hidden = self.body(rows, hidden, episode_starts)
+        hidden after the last step `(B, N, H)`); with `agents`, hidden and outputs hold their columns."""
+        n = self.n_agents if agents is None else len(agents)
+        rows = state.unsqueeze(-2).expand(*state.shape[:-1], n, state.shape[-1])
+        values, _, hidden = self.body(rows, hidden, episode_starts, agents)
         return values.squeeze(-1), hidden
 
 

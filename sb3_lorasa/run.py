@@ -140,7 +140,7 @@ def architecture(spec: EnvSpec, args: Any, clusters: list[int] | None) -> dict:
         "squash_actions": args.squash_actions,
         "agent_id_width": spec.n_agents if args.agent_id_width is None else args.agent_id_width,
         "layer_norm": args.layer_norm,
-        "critic": getattr(args, "critic", "mlp"),  # A2PO has the MLP critic only
+        "critic": args.critic,
     }
 
 

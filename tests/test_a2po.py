@@ -211,9 +211,12 @@ def _spec_and_args(env: str):
     return EnvSpec.of(make_array_env(env)), a2po.Args(env=env)
 
 
-def test_resume_equals_straight_run(tmp_path):
-    """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half)."""
-    common = dict(rank=4, switch_step=400)
+@pytest.mark.parametrize("options", [{}, dict(critic="recurrent", layer_norm="every-layer")],
+                         ids=["mlp critic", "the authors' networks"])
+def test_resume_equals_straight_run(tmp_path, options):
+    """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half); a
+    recurrent critic runs on each agent's turn on that agent's columns and keeps its hidden state."""
+    common = dict(rank=4, switch_step=400, **options)
     straight = a2po.main(quick_args(a2po, tmp_path, COMBAT, "straight", total_timesteps=1600, **common))
     first = a2po.main(quick_args(a2po, tmp_path, COMBAT, "halves", total_timesteps=800, **common))
     resumed = a2po.main(replace(quick_args(a2po, tmp_path, COMBAT, "x", total_timesteps=1600), resume=str(first)))

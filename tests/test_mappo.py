@@ -89,16 +89,15 @@ AUTHORS_PHASE2 = dict(lora_init="authors", lora_full_rank="narrow", ratio="per-d
 LORALIB_PHASE2 = dict(lora_init="peft", lora_full_rank="none")
 
 
-AUTHORS_NETWORKS = dict(AUTHORS_PHASE2, critic="recurrent", layer_norm="every-layer")
+AUTHORS_SETUP = dict(AUTHORS_PHASE2, critic="recurrent", layer_norm="every-layer")  # and their networks
 
 
-@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", LORALIB_PHASE2), ("walker3x2", AUTHORS_PHASE2),
-                                          ("walker3x2", AUTHORS_NETWORKS)])
+@pytest.mark.parametrize("env, options", [(COMBAT, {}), ("walker3x2", LORALIB_PHASE2), ("walker3x2", AUTHORS_SETUP)])
 def test_resume_equals_straight_run(tmp_path, env, options):
     """N steps, stop, resume to 2N == 2N straight (the run switches to LoRA in the first half).
-    On MaMuJoCo the envs are restored mid-episode from envs.pkl, with a recurrent critic its hidden
-    state too. With the authors' phase 2 the std and the mean head hold full-rank deltas, and the
-    ratio is per action dim."""
+    On MaMuJoCo the envs are restored mid-episode from envs.pkl. With the authors' setup the std and
+    the mean head hold full-rank deltas, the ratio is per action dim, and the recurrent critic's
+    hidden state is restored too."""
     common = dict(rank=4, switch_step=400, **options)
     straight = mappo.main(quick_args(tmp_path, env, "straight", total_timesteps=1600, **common))
     first = mappo.main(quick_args(tmp_path, env, "halves", total_timesteps=800, **common))
