@@ -225,9 +225,9 @@ GRIDS = {
                   {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
                   method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]},
                   env_methods={"walker3x2": ["ps", "ps+lora", "nps"], "MMM2": ["ps-pilot", "ps", "ps+lora"]},
-                  # MMM2's cells started (2026-12-21) before the preset took the authors' LayerNorms; they
-                  # keep the placement they started with, so that each PS+LoRA cell matches its PS run
-                  env_flags={"MMM2": ["--layer-norm", "input-gru"]},
+                  # MMM2's cells started (2026-12-21) before the preset took the authors' networks; they
+                  # keep the ones they started with, so that each PS+LoRA cell matches its PS run
+                  env_flags={"MMM2": ["--layer-norm", "input-gru", "--critic", "mlp"]},
                   switch="paper"),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],

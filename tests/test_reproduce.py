@@ -354,7 +354,7 @@ def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
         first, keep, rest = grid.commands(base, tmp_path, base.extra)
         episodes = "10" if env == "walker3x2" else "32"
         # MMM2's cells keep the LayerNorm placement they started with, the PS run and its PS+LoRA cell alike
-        pinned = ["--layer-norm", "input-gru"] if env == "MMM2" else []
+        pinned = ["--layer-norm", "input-gru", "--critic", "mlp"] if env == "MMM2" else []
         assert first[-8 - len(pinned):] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset",
                                             "paper", *pinned, "--total-timesteps", str(step)]
         assert lora.extra == base.extra
