@@ -90,8 +90,8 @@ configs), on purpose or untested; none of these was changed without a measuremen
    clip-coef`, with phase 2's own `--lora-clip-coef`, `--lora-ent-coef`, `--lora-update-epochs`
    and `--lora-critic-learning-rate`).
  - Networks: LayerNorm on the input and after the GRU only (theirs after every hidden layer too:
-   `--layer-norm every-layer`, which `--preset paper` sets, measured in docs/reproducing.md); an MLP
-   critic (theirs recurrent, like the actor: `--critic recurrent`).
+   `--layer-norm every-layer`); an MLP critic (theirs recurrent, like the actor: `--critic
+   recurrent`). `--preset paper` sets both, measured in docs/reproducing.md.
  - Observations: gymnasium-robotics' defaults, whose local observations include the root's
    position and velocity (theirs omit them), on MuJoCo v5 (theirs v2 through mujoco-py).
  - Value normalisation: one running mean / variance for all agents, updated once per rollout

@@ -166,7 +166,10 @@ SPS = {"3m": 3900, "8m": 1000, "2s3z": 3000, "3s5z": 1000, "1c3s5z": 900, "MMM":
        "halfcheetah2x3": 2800, "walker3x2": 2300, "ant4x2": 700}
 # With --preset paper (16 x 250 on MaMuJoCo, 10 x 320 on SMAC maps, 1 minibatch): two runs at a time,
 # `python algos/mappo_lora.py --preset paper --env ENV --rank 0` for 6 iterations, the median SPS.
-PRESET_SPS = {"walker3x2": 2600, "MMM2": 1580}
+# walker3x2 remeasured on 2026-12-21 at 22:27 with the authors' networks the preset now sets (LayerNorm
+# after every layer, recurrent critic): 1789 and 2063 (2700 with the MLP critic, 3290 with neither).
+# MMM2 is the rate of the grid's cells, which keep the networks they started with (Grid.env_flags).
+PRESET_SPS = {"walker3x2": 1930, "MMM2": 1580}
 # Greedy evaluation, env steps/s: 10 episodes of a trained halfcheetah2x3 policy (1000 steps each) took
 # 6.6 s; combat maps are left at the older 3000 (32 episodes of 3m took 0.8 s).
 EVAL_SPS = {True: 1500, False: 3000}  # by envs.is_mamujoco

@@ -145,8 +145,11 @@ AUTHORS = {
     "lora_full_rank": ("narrow", "authors' onpolicy/algorithms/utils/lora/lora_v3/linear.py"),
     # MLPLayer and the GRU's RNNLayer: a LayerNorm after every hidden layer's ReLU (fc1, fc2, fc3, fc6), besides
     # the input's and the GRU output's (both envs; no config flag turns them off). Measured on walker3x2 PS
-    # at 3M, 3 seeds (docs/reproducing.md, "The PS gap"): see the numbers there.
+    # at 3M, 3 seeds (docs/reproducing.md, "Where our PS stands at the preset").
     "layer_norm": ("every-layer", "authors' onpolicy/algorithms/utils/lora/lora_v3/mlp.py, rnn.py"),
+    # R_Critic: MLPBase, RNNLayer and v_out on the centralised input, recurrent whenever the actor is
+    # (use_recurrent_policy), in both algorithms. Measured on walker3x2 PS at 3M (docs/reproducing.md).
+    "critic": ("recurrent", "authors' onpolicy/algorithms/r_mappo/algorithm/r_actor_critic.py"),
     # --loop_order agent in run_scripts/MUJOCO/*.sh, ppo in run_scripts/SMAC/*.sh (A2PO).
     "loop_order": ({True: "agent", False: "ppo"}, "authors' run_scripts/MUJOCO/*.sh, SMAC/*.sh"),
 }
@@ -188,6 +191,7 @@ def paper_flags(algo: str, env: str, sharing: str) -> dict[str, tuple[Any, str]]
     put(source, eval_interval=every * steps, huber_delta=AUTHORS["huber_delta"][0])
     put(AUTHORS["value_clip"][1], value_clip=AUTHORS["value_clip"][0])
     put(AUTHORS["layer_norm"][1], layer_norm=AUTHORS["layer_norm"][0])
+    put(AUTHORS["critic"][1], critic=AUTHORS["critic"][0])
     if algo == "mappo" and mujoco:
         put(AUTHORS["ratio"][1], ratio=AUTHORS["ratio"][0])
     if algo == "a2po":

@@ -109,7 +109,8 @@ def resolved(script, argv: list[str]):
 
 
 PAPER_RUN = dict(preset="paper", total_timesteps=12_000_000, gamma=0.99, num_minibatches=1, chunk_len=10,
-                 hidden_size=64, max_grad_norm=10.0, huber_delta=10.0, value_clip="clip-coef", layer_norm="every-layer")
+                 hidden_size=64, max_grad_norm=10.0, huber_delta=10.0, value_clip="clip-coef", layer_norm="every-layer",
+                 critic="recurrent")
 WALKER = dict(PAPER_RUN, env="walker3x2", num_envs=16, num_steps=250, gae_lambda=0.93, eval_episodes=10,
               eval_interval=200_000, clip_coef=0.2, update_epochs=5, learning_rate=3e-4, ent_coef=0.0, ratio="per-dim")
 MMM2 = dict(PAPER_RUN, env="MMM2", num_envs=10, num_steps=320, gae_lambda=0.95, eval_episodes=32,
