@@ -22,6 +22,7 @@ import csv
 import shutil
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -236,18 +237,28 @@ def progress(cell: Cell) -> tuple[int, list[str]]:
     return latest_step(cell.path), sorted(p.name for p in cell.path.glob("*switch_*"))
 
 
+# Set on a Ctrl-C of the grid (reproduce.py). The Ctrl-C reaches the running legs too (one process
+# group): each saves a checkpoint and exits 0, and no cell starts another leg.
+STOP = threading.Event()
+
+
 def run_cell(cell: Cell, runs_dir: Path, extra: list[str], log: Path) -> bool:
-    """Bring one cell to its budget (each leg its own process); False if a leg failed."""
+    """Bring one cell to its budget (each leg its own process); False if a leg failed or the grid
+    was stopped (`STOP`) before the cell finished."""
     with open(log, "a") as out:
         while cell.final() is None:
             before = progress(cell)
             for cmd in commands(cell, runs_dir, extra):
+                if STOP.is_set():
+                    return False
                 if cmd == KEEP_SWITCH:
                     keep_checkpoint(cell.path, "switch")
                 elif cmd == CHECK_AUTO:
                     check_auto(cell)
                 elif subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT).returncode != 0:
                     return False
+            if STOP.is_set():
+                return cell.final() is not None
             if progress(cell) == before and cell.final() is None:
                 print(f"{cell.path}: no progress; see {log}", file=out, flush=True)
                 return False

@@ -719,6 +719,18 @@ def main() -> None:
         # A local worker gets its next cell at the next check, so local checks are frequent.
         try:
             failed = schedule(to_run, launcher, opts.poll or (1.0 if opts.launcher == "local" else 10.0))
+        except KeyboardInterrupt:
+            grid.STOP.set()  # no cell starts another leg
+            if opts.launcher != "local":
+                sys.exit("\nCtrl-C: stopped waiting; the jobs already submitted keep running (squeue; scancel "
+                         "them before running the same command again, which submits every unfinished cell)")
+            print("\nCtrl-C: each running cell saves a checkpoint and stops (Ctrl-C again to quit at once); "
+                  "the same command resumes the grid", file=sys.stderr, flush=True)
+            try:
+                launcher.pool.shutdown(wait=True)
+            except KeyboardInterrupt:
+                pass
+            sys.exit(130)
         except SlurmSilent as err:
             sys.exit(f"error: {err}. Stopped waiting; the cells that finished are kept, and the same command "
                      "submits the rest (check the cluster with sinfo / squeue first)")

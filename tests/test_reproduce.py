@@ -363,3 +363,32 @@ def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
     # a smaller budget scales the paper's switch with it, to an eval step
     g.budgets = {"walker3x2": 1_200_000, "MMM2": 1_200_000}
     assert reproduce.GridCell(tmp_path, g, "mappo", "walker3x2", "ps+lora", 1).switch == 200_000
+
+
+def test_after_a_ctrl_c_no_cell_starts_another_leg(tmp_path, monkeypatch):
+    """A Ctrl-C of the grid reaches its running legs, which save and exit 0; `grid.STOP`, set by the
+    grid, then keeps `run_cell` from starting the cell's next leg or keeping a switch checkpoint."""
+    monkeypatch.setattr(grid, "STOP", grid.threading.Event())
+    ran = []
+    legs = [[sys.executable, "-c", f"open({str(tmp_path / f'leg{i}')!r}, 'w')"] for i in range(2)]
+    monkeypatch.setattr(grid, "commands", lambda cell, runs_dir, extra: [legs[0], grid.KEEP_SWITCH, legs[1]])
+    monkeypatch.setattr(grid, "progress", lambda cell: len(ran))
+    monkeypatch.setattr(grid, "keep_checkpoint", lambda path, name: ran.append("keep"))
+    real_run = grid.subprocess.run
+
+    def run_then_ctrl_c(cmd, **kwargs):  # the Ctrl-C arrives while the first leg runs
+        ran.append(cmd)
+        assert len(ran) < 5, "run_cell went on after the Ctrl-C"
+        grid.STOP.set()
+        return real_run(cmd, **kwargs)
+
+    monkeypatch.setattr(grid.subprocess, "run", run_then_ctrl_c)
+
+    class Unfinished:
+        path = tmp_path / "cell"
+
+        def final(self):
+            return None
+
+    assert grid.run_cell(Unfinished(), tmp_path, [], tmp_path / "cell.log") is False
+    assert ran == [legs[0]] and (tmp_path / "leg0").exists() and not (tmp_path / "leg1").exists()
