@@ -302,7 +302,7 @@ class Critic(nn.Module):
 
 
 class RecurrentCritic(nn.Module):
-    """`--critic recurrent` (MAPPO): the authors' critic (their R_Critic: MLPBase, RNNLayer, v_out), the
+    """`--critic recurrent`: the authors' critic (their R_Critic: MLPBase, RNNLayer, v_out), the
     actor's own layers on `[global state, one-hot agent id]`: LayerNorm -> fc1 -> fc2 -> fc3 -> GRU ->
     fc6 -> value, LayerNorms per `layer_norm`, shared by all agents. Its last layer starts with gain 1
     (the authors' v_out), not the policy head's 0.01.
