@@ -8,17 +8,18 @@ time (issue 37): MAPPO PS on walker3x2, one run per call, logged like any run of
     python benchmarks/paper_gap.py --variant harl --seed 1 --total-timesteps 2000000
 
 Variants:
-  paper        `--preset paper` with `--layer-norm input-gru`: the preset as first measured, LayerNorms on
-               the input and after the GRU only.
+  paper        `--preset paper` with `--layer-norm input-gru --critic mlp`: the preset as first measured,
+               LayerNorms on the input and after the GRU only, our MLP critic.
   authors-obs  `paper` with the authors' observations: each agent sees its own joints and its
                neighbours' positions, not the root's height, angle and velocities. gymnasium-robotics
                adds the root to every agent's observation; the authors' `mujoco_multi.py` adds no global
                categories unless its config names some. Built as `global_categories=()`.
   authors-ln   `paper` with the authors' LayerNorms: also one after every hidden layer's ReLU
                (`--layer-norm every-layer`; their lora_v3 mlp.py and rnn.py). The preset sets it since
-               this comparison (3 seeds, docs/reproducing.md), so this variant is `--preset paper` as it is.
+               this comparison (3 seeds, docs/reproducing.md).
   authors-critic  `authors-ln` with the authors' critic (`--critic recurrent`): the actor's layers and GRU
-               on [state, agent id], trained on the same chunks, instead of our MLP critic.
+               on [state, agent id], trained on the same chunks, instead of our MLP critic. This
+               variant is `--preset paper` as it is now.
   harl         HARL's tuned Walker 2x3 MAPPO config where our flags can express it: 20 x 200 steps per
                update, lr 1e-3 for actor and critic, clip 0.05 (value clip too), 5 epochs, 2 minibatches,
                GAE lambda 0.95, no entropy bonus, hidden 128. Not expressible: its MLP actor (ours is
@@ -47,7 +48,7 @@ HARL_FLAGS = ["--num-envs", "20", "--num-steps", "200", "--learning-rate", "1e-3
               "--value-clip", "clip-coef", "--update-epochs", "5", "--num-minibatches", "2", "--gae-lambda", "0.95",
               "--ent-coef", "0", "--hidden-size", "128", "--rank", "0", "--eval-interval", "200000",
               "--eval-episodes", "10"]
-PAPER = ["--preset", "paper", "--rank", "0", "--layer-norm", "input-gru"]
+PAPER = ["--preset", "paper", "--rank", "0", "--layer-norm", "input-gru", "--critic", "mlp"]
 AUTHORS_LN = [*PAPER, "--layer-norm", "every-layer"]
 VARIANTS = {"paper": PAPER, "authors-obs": PAPER, "authors-ln": AUTHORS_LN,
             "authors-critic": [*AUTHORS_LN, "--critic", "recurrent"], "harl": HARL_FLAGS}
