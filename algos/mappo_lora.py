@@ -135,6 +135,7 @@ from sb3_lorasa.run import (
     architecture,
     close_run,
     eval_only,
+    final_state_value,
     find_clusters,
     make_actor,
     open_env,
@@ -142,6 +143,7 @@ from sb3_lorasa.run import (
     record_iteration,
     restore_training_state,
     resumed_flags,
+    rollout_values,
     save_training_state,
     seed_everything,
     show_progress,
@@ -632,13 +634,9 @@ def main(args: Args) -> Path:
                 for e, info in enumerate(infos):
                     if dones[e] and info.get("TimeLimit.truncated", False):  # [5] bootstrap at time limits
                         final_state = torch.as_tensor(info["terminal_observation"]["state"], device=device)
-                        with torch.no_grad():
-                            if recurrent_critic:  # the final state continues the episode's critic state
-                                final_norm = critic(final_state[None, None], new_critic_hidden[e:e + 1],
-                                                    torch.zeros(1, 1, device=device))[0][0, 0]
-                            else:
-                                final_norm = critic(final_state)
-                            final_value = value_norm.denormalize(final_norm).cpu().numpy()
+                        final_norm = final_state_value(critic, final_state,
+                                                       new_critic_hidden[e:e + 1] if recurrent_critic else None)
+                        final_value = value_norm.denormalize(final_norm).cpu().numpy()
                         rewards[e] += args.gamma * final_value
                     if "episode" in info:
                         finished_returns.append(float(info["episode"]["r"]))
@@ -661,16 +659,12 @@ def main(args: Args) -> Path:
             # SB3's, on denormalised values: A_t = delta_t + gamma lambda (1 - s_t+1) A_t+1, delta_t = r_t +
             # gamma (1 - s_t+1) V_t+1 - V_t, with s_t+1 SB3's episode start of step t+1 (after the last step:
             # the `dones` given here, next_starts), so no return crosses an episode's end.
-            with torch.no_grad():  # [2] the critic's values of every step at once, then after the last step
-                last_state = torch.as_tensor(next_obs["state"], device=device)
-                if recurrent_critic:
-                    values_norm = torch.stack(step_values)
-                    last_starts = torch.tensor(next_starts[None], device=device)
-                    last_norm = critic(last_state[None], critic_hidden, last_starts)[0][0]
-                else:
-                    values_norm, last_norm = critic(torch.as_tensor(buffer.states, device=device)), critic(last_state)
-                buffer.set_values(values_norm, value_norm.denormalize(values_norm))
-                last_values = value_norm.denormalize(last_norm)
+            values_norm, last_norm = rollout_values(  # [2] every step's values, then after the last step
+                critic, buffer, step_values, torch.as_tensor(next_obs["state"], device=device), critic_hidden,
+                torch.tensor(next_starts, device=device),
+            )
+            buffer.set_values(values_norm, value_norm.denormalize(values_norm))
+            last_values = value_norm.denormalize(last_norm)
             buffer.compute_returns_and_advantage(last_values.reshape(-1), np.repeat(next_starts, N))
             rollout_s = time.perf_counter() - iteration_start
 

@@ -51,7 +51,7 @@ from sb3_lorasa.checkpoints import (
 from sb3_lorasa.errors import ConfigError
 from sb3_lorasa.evaluation import evaluate, write_gif
 from sb3_lorasa.lora import count_parameters, load_lora_state_dict, lora_state_dict
-from sb3_lorasa.networks import RecurrentActor, ValueNormalizer
+from sb3_lorasa.networks import RecurrentActor, RecurrentCritic, ValueNormalizer
 from sb3_lorasa.provenance import warn_version_changes, write_metadata
 from sb3_lorasa.transfer import check_fits, eval_args, with_own_agent_buffers
 from sb3_lorasa.vec_envs import EnvSpec, env_options, env_snapshot, make_array_env, make_vec_env, restore_vec_env
@@ -209,6 +209,31 @@ def start_envs(
     vec_env = make_vec_env(args.env, args.num_envs, args.seed + 1000 * iteration, args.vec_env, options=options)
     next_obs, hidden = vec_env.reset(), actor.initial_state(args.num_envs, device)
     return vec_env, next_obs, np.ones(args.num_envs, np.float32), hidden, deque(maxlen=20), deque(maxlen=20)
+
+
+# ---- The critic's values of a rollout [2] -----------------------------------------------------------------
+
+
+@torch.no_grad()
+def final_state_value(critic: torch.nn.Module, final_state: torch.Tensor, hidden_row: torch.Tensor | None
+                      ) -> torch.Tensor:
+    """Normalised values `(N,)` of one env's final state at a time limit, for the bootstrap [5]; a
+    recurrent critic continues the episode's state `hidden_row` `(1, N, H)`."""
+    if isinstance(critic, RecurrentCritic):
+        return critic(final_state[None, None], hidden_row, torch.zeros(1, 1, device=final_state.device))[0][0, 0]
+    return critic(final_state)
+
+
+@torch.no_grad()
+def rollout_values(critic: torch.nn.Module, buffer: MultiAgentRolloutBuffer, step_values: list[torch.Tensor],
+                   last_state: torch.Tensor, hidden: torch.Tensor | None, last_starts: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised values of every step of the rollout `(T, E, N)` and of the state after its last step
+    `(E, N)`: the MLP critic's in one pass over the stored states; a recurrent critic's from the
+    rollout's steps (`step_values`), then one step more from its `hidden` state (`last_starts` `(E,)`)."""
+    if isinstance(critic, RecurrentCritic):
+        return torch.stack(step_values), critic(last_state[None], hidden, last_starts[None])[0][0]
+    return critic(torch.as_tensor(buffer.states, device=last_state.device)), critic(last_state)
 
 
 # ---- The training state: saved, and read back on --resume ------------------------------------------------
