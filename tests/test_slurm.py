@@ -8,6 +8,7 @@ one-line errors for a bad Slurm set-up use stand-in commands and run anywhere.
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -97,7 +98,10 @@ def test_killed_and_cancelled_jobs_are_reported_and_a_rerun_submits_only_them(cl
         name = f"3m__mappo__ps__{seed}__8k"
         when, line = next((t, line) for t, line in lines if line.startswith(f"FAILED {name}"))
         assert when - killed_at < 30, line  # reported within a bounded time, while seed 1 still runs
-        assert f"log: {runs / name}.log" in line and f"Slurm job {array}_{seed - 1} " in line, line
+        assert f"log: {runs / name}.log" in line, line
+        # the job is named; its sacct state follows when sacct had it before the job's result file
+        # appeared (a killed job's submitit wrapper may write one at once), so it may be missing
+        assert re.search(rf"Slurm job {array}_{seed - 1}( [A-Z_]+)?, job log ", line), line
     assert "error: 2 cells failed: 3m__mappo__ps__2__8k, 3m__mappo__ps__3__8k" in output
     finished = runs / "3m__mappo__ps__1__8k"
     assert (finished / "marl_eval.json").exists()
