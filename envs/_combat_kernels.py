@@ -67,6 +67,7 @@ SHIELD_REGEN_DELAY = 10.0  # ... after this many seconds without damage
 HEAL_RATE = 9.0  # hp per second
 HP_PER_ENERGY = 3.0
 ENERGY_MAX = 200.0
+ENERGY_START = 50.0  # a medivac spawns with 50 of its 200 energy (StarCraft II; SMAClite's unit file)
 ENERGY_REGEN_RATE = 0.7875
 MIN_HP_DAMAGE = 0.5  # SC2: armour never reduces a hit below 0.5
 SPLASH_HALF_LENGTH = 1.5  # colossus beam: a segment through the target, perpendicular to the shot

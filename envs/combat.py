@@ -20,7 +20,8 @@ episode return is 20; the per-map episode limit, reported as truncation.
 Simplifications (SC2 is far richer): an open square arena without terrain; no projectiles (hits
 land at the end of the tick they are fired in); collisions are a pairwise push-apart of ground
 units; the colossus beam hits every ground enemy within 0.5 of a 3-unit segment through its
-target, perpendicular to the shot; medivacs heal 9 hp/s for 1 energy per 3 hp; zealots, colossi
+target, perpendicular to the shot; medivacs heal 9 hp/s for 1 energy per 3 hp and spawn with 50
+of their 200 energy; zealots, colossi
 and marauders cannot shoot air (the medivac). Each army starts as SMAClite lays out SMAC's
 maps: a square block of touching units (`square_block`), 14 from the other army's centre
 (SMAClite's group centres, beyond sight range), with the types listed first (stalkers, colossi,
@@ -530,14 +531,14 @@ class CombatEnv(ParallelEnv):
     def _set_start_state(self) -> None:
         """A battle's start lives in the stat table, so that a reset is a copy of it plus the jitter
         (the vectorised env resets from the same table): the positions before jitter, full hp,
-        shields and energy, no target, and the enemies' attack-move order."""
+        shields, a medivac's energy at spawn, no target, and the enemies' attack-move order."""
         n, stats = self.n_allies, self._stats
         ally_x = 0.5 * (ARENA_SIZE - START_GAP)
         stats[:n, K.X:K.Y + 1] = square_block(stats[:n, K.RADIUS], ally_x, 0.5 * ARENA_SIZE, 1.0)
         stats[n:, K.X:K.Y + 1] = square_block(stats[n:, K.RADIUS], ally_x + START_GAP, 0.5 * ARENA_SIZE, -1.0)
         stats[:, K.HP] = stats[:, K.HP_MAX]
         stats[:, K.SHIELD] = stats[:, K.SHIELD_MAX]
-        stats[:, K.ENERGY] = np.where(stats[:, K.HEALER] > 0, K.ENERGY_MAX, 0.0)
+        stats[:, K.ENERGY] = np.where(stats[:, K.HEALER] > 0, K.ENERGY_START, 0.0)
         stats[:, K.ALIVE] = 1.0
         stats[:, K.TARGET] = -1.0
         stats[:, K.SHOT_AT] = -1.0

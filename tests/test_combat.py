@@ -360,7 +360,25 @@ def test_medivac_heals_and_spends_energy() -> None:
     units[0, [K.X, K.Y]] = units[1, [K.X, K.Y]] + (1.0, 0.0)
     units[0, K.ORDER], units[0, K.TARGET] = K.HEAL, 1
     K._act(units, 0, 1.0, np.empty((3, 2), np.int64), 0)
-    assert units[1, K.HP] == pytest.approx(29) and units[0, K.ENERGY] == pytest.approx(200 - 3)
+    assert units[1, K.HP] == pytest.approx(29) and units[0, K.ENERGY] == pytest.approx(50 - 3)
+
+
+def test_a_medivac_spawns_with_50_of_its_200_energy_and_stops_healing_when_it_runs_out() -> None:
+    env = combat_env(allies={"medivac": 1, "marine": 1}, enemies={"marine": 2}, episode_limit=10)
+    env.reset(seed=0)
+    units = env._units
+    assert units[0, K.ENERGY] == 50 and units[[1, 2, 3], K.ENERGY].tolist() == [0, 0, 0]
+    assert env.state()[1] == 50 / 200  # SMAC's state: a medivac's energy in the cooldown column
+    units[1, K.HP] = 1
+    units[0, [K.X, K.Y]] = units[1, [K.X, K.Y]] + (1.0, 0.0)
+    units[0, K.ORDER], units[0, K.TARGET] = K.HEAL, 1
+    for _ in range(20):  # 20 s of healing at 9 hp/s would be 180 hp; 50 energy buys 150, less than 44 missing
+        K._act(units, 0, 1.0, np.empty((3, 2), np.int64), 0)
+    assert units[1, K.HP] == 45 and units[0, K.ENERGY] == pytest.approx(50 - 44 / 3)
+    units[1, K.HP], units[0, K.ENERGY] = 1, 1.0  # 1 energy left: 3 hp, then nothing
+    for _ in range(3):
+        K._act(units, 0, 1.0, np.empty((3, 2), np.int64), 0)
+    assert units[1, K.HP] == pytest.approx(4) and units[0, K.ENERGY] == pytest.approx(0)
 
 
 def test_shields_regenerate_after_ten_seconds() -> None:
