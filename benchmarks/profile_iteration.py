@@ -30,7 +30,6 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-import tyro
 from stable_baselines3.common.logger import Logger
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -38,23 +37,31 @@ from _scripts import load_script  # noqa: E402
 
 import envs  # noqa: E402
 from sb3_lorasa.lora import agent_layers  # noqa: E402
-from sb3_lorasa.networks import Critic, RecurrentActor  # noqa: E402
+from sb3_lorasa.networks import Critic, RecurrentActor, RecurrentCritic  # noqa: E402
+from sb3_lorasa.presets import preset_cli  # noqa: E402
 from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env  # noqa: E402
 
 PAPER_SHAPE = {True: ["--num-envs", "16", "--num-steps", "250"], False: ["--num-envs", "10", "--num-steps", "320"]}
 
 
+_timing = []  # the timed call running now: a call inside it (the recurrent critic's body) counts for it
+
+
 @contextlib.contextmanager
 def timed(owner: type, method: str, totals: dict, key) -> None:
-    """Add the seconds of every call of `owner.method` to `totals[key(grad enabled)]`."""
+    """Add the seconds of every outermost call of `owner.method` to `totals[key(grad enabled)]`."""
     original = getattr(owner, method)
 
     def wrapper(self, *args, **kwargs):
+        if _timing:
+            return original(self, *args, **kwargs)
+        _timing.append(method)
         start = time.perf_counter()
         try:
             return original(self, *args, **kwargs)
         finally:
             totals[key(torch.is_grad_enabled())] += time.perf_counter() - start
+            _timing.pop()
 
     setattr(owner, method, wrapper)
     try:
@@ -72,7 +79,8 @@ def profile(env: str, iterations: int, flags: list[str]) -> dict[str, float]:
             *shape, *flags]
     totals: dict[str, float] = defaultdict(float)
     with tempfile.TemporaryDirectory() as runs_dir:
-        args = tyro.cli(mappo.Args, args=[*argv, "--runs-dir", runs_dir, "--run-name", "p"])
+        # as the script reads its flags: with --preset, every flag given wins over the preset's value
+        args = preset_cli(mappo.Args, "mappo", mappo.DEFAULT_ENV, [*argv, "--runs-dir", runs_dir, "--run-name", "p"])
         vec_env = type(make_vec_env(env, 1, 0))  # the class training steps (--vec-env auto)
         marks = []  # the timers at each logger dump: the end of each iteration
         dump = Logger.dump
@@ -84,7 +92,8 @@ def profile(env: str, iterations: int, flags: list[str]) -> dict[str, float]:
         with contextlib.ExitStack() as stack:
             stack.enter_context(timed(vec_env, "step_wait", totals, lambda grad: "env"))
             stack.enter_context(timed(RecurrentActor, "forward", totals, lambda g: "actor_fwd" if g else "actor"))
-            stack.enter_context(timed(Critic, "forward", totals, lambda g: "critic_fwd" if g else "critic"))
+            for critic in (Critic, RecurrentCritic):
+                stack.enter_context(timed(critic, "forward", totals, lambda g: "critic_fwd" if g else "critic"))
             stack.enter_context(contextlib.redirect_stdout(io.StringIO()))  # the script's per-iteration tables
             Logger.dump = marked
             try:
@@ -107,7 +116,7 @@ def profile(env: str, iterations: int, flags: list[str]) -> dict[str, float]:
 
 def update_gflop(env: str, epochs: int = 5) -> tuple[float, int]:
     """(GFLOP of one MAPPO PS update at the paper's shape, agent-steps per update): 2 FLOP per
-    multiply-add, forward plus a backward of twice its cost."""
+    multiply-add, forward plus a backward of twice its cost; the default networks (the MLP critic)."""
     spec = EnvSpec.of(make_array_env(env))
     actor = RecurrentActor(spec.obs_dim, spec.n_agents, spec.action_dim, spec.discrete)
     critic = Critic(spec.state_dim, spec.n_agents)

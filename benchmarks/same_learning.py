@@ -2,10 +2,12 @@
 
     python benchmarks/same_learning.py run --old 09432c3 --new 5dffc47 --out runs/same   # 12 runs, 2 at a time
     python benchmarks/same_learning.py report --out runs/same                            # the table
+    python benchmarks/same_learning.py run --old A --new B --out runs/same-rc --flags="--critic recurrent"
 
 `run` checks both revisions out as git worktrees and trains MAPPO with the scripts' defaults (their
-default budget and evals) for every env and seed in each, `--workers` runs at a time, old and new of
-one seed next to each other so that both see the same load. Finished runs (a `final` checkpoint) are
+default budget and evals; `--flags` adds flags to every run, for a change that only they reach) for
+every env and seed in each, `--workers` runs at a time, old and new of one seed next to each other so
+that both see the same load. Finished runs (a `final` checkpoint) are
 skipped, so the same command resumes an interrupted comparison. `report` prints each run's score (the
 mean of its last 4 evals, as `report.py` scores a grid), per env the IQM of each revision and
 P(new > old) with its 95% bootstrap CI (`report.improvement`). The change learns the same when the
@@ -15,8 +17,8 @@ interval holds 0.5.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
+import shlex
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -25,22 +27,18 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from grid import read_curve  # noqa: E402  (benchmarks/grid.py)
 from report import _iqm, improvement, score  # noqa: E402  (benchmarks/report.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def evals(run: Path, metric: str) -> list[float]:
-    with open(run / "progress.csv") as f:
-        return [float(r[f"eval/{metric}"]) for r in csv.DictReader(f) if r.get(f"eval/{metric}")]
-
-
-def train(tree: Path, env: str, seed: int, runs_dir: Path, name: str) -> None:
+def train(tree: Path, env: str, seed: int, runs_dir: Path, name: str, flags: list[str]) -> None:
     if (runs_dir / name / "checkpoints" / "final").exists():
         return
     log = runs_dir / f"{name}.log"
     cmd = [sys.executable, str(tree / "algos" / "mappo_lora.py"), "--env", env, "--seed", str(seed),
-           "--no-progress-bar", "--runs-dir", str(runs_dir), "--run-name", name]
+           "--no-progress-bar", "--runs-dir", str(runs_dir), "--run-name", name, *flags]
     if (runs_dir / name / "checkpoints" / "latest").exists():
         cmd = [sys.executable, str(tree / "algos" / "mappo_lora.py"), "--resume", str(runs_dir / name)]
     with open(log, "a") as out:
@@ -61,7 +59,8 @@ def run(opts: argparse.Namespace) -> None:
     jobs = [(trees[label], env, seed, f"{env}__{label}__{seed}")
             for seed in opts.seeds for env in opts.envs for label in ("old", "new")]
     with ThreadPoolExecutor(opts.workers) as pool:
-        for done in pool.map(lambda job: train(job[0], job[1], job[2], runs_dir, job[3]), jobs):
+        flags = shlex.split(opts.flags)
+        for done in pool.map(lambda job: train(job[0], job[1], job[2], runs_dir, job[3], flags), jobs):
             del done
     print(f"runs in {runs_dir}; worktrees {', '.join(str(t) for t in trees.values())} (git worktree remove)")
 
@@ -76,10 +75,10 @@ def report(opts: argparse.Namespace) -> None:
         if (path / "progress.csv").exists():  # a run folder, or its progress.csv kept alone
             env, label, seed = path.name.split("__")
             metric = "episodic_return" if envs.is_mamujoco(env) else "win_rate"
-            found.setdefault(env, {}).setdefault(label, {})[int(seed)] = score(evals(path, metric))
-            with open(path / "progress.csv") as f:
-                last_step[path.name] = int(float(list(csv.DictReader(f))[-1]["time/total_timesteps"]))
-    print("Score: the mean of the last 4 evals; in brackets the run's last env step.\n")
+            curve = read_curve(path)  # its evals, across the CSVs of its resumes
+            found.setdefault(env, {}).setdefault(label, {})[int(seed)] = score([row[metric] for row in curve])
+            last_step[path.name] = int(curve[-1]["step"])
+    print("Score: the mean of the last 4 evals; in brackets the env step of the run's last eval.\n")
     print("| env | seed | old | new |\n|---|---:|---:|---:|")
     for env, by_label in found.items():
         for seed in sorted(set(by_label.get("old", {})) | set(by_label.get("new", {}))):
@@ -109,6 +108,7 @@ def main() -> None:
     r.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--out", required=True, help="folder for the worktrees and the runs")
+    r.add_argument("--flags", default="", help="more flags for every run, e.g. --flags='--critic recurrent'")
     rep = sub.add_parser("report", help="print the scores and P(new > old)")
     rep.add_argument("--out", required=True)
     opts = parser.parse_args()

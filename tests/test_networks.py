@@ -61,6 +61,43 @@ def test_critic_of_one_state_row():
 ACTOR_TOL = sum_tolerance(terms=7 * (3 * H + S + N), magnitude=50.0, dtype=F64)
 
 
+@pytest.mark.parametrize("layer_norm", ["input-gru", "every-layer"])
+@pytest.mark.parametrize("width", [None, 8], ids=["one-hot", "padded id"])
+@pytest.mark.parametrize("agents", [None, [3, 1]], ids=["all agents", "subset"])
+def test_recurrent_critic_equals_its_definition(layer_norm, width, agents):
+    """`--critic recurrent`: its forward (LayerNorm and fc1 once per state) gives the values, final hidden
+    states and parameter gradients of its definition (each agent's row `[state, id_i]` through the body),
+    over chunks with episode starts, from random hidden states."""
+    T, B = 6, 3
+    critic = RecurrentCritic(S, N, H, id_width=width, layer_norm=layer_norm).to(F64)
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in critic.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=F64) * 0.5)
+    index = None if agents is None else torch.tensor(agents)
+    n = N if agents is None else len(agents)
+    state = torch.randn(T, B, S, generator=gen, dtype=F64) * 3 + 1
+    hidden = torch.randn(B, n, H, generator=gen, dtype=F64)
+    starts = torch.zeros(T, B)
+    starts[2, 1] = starts[4, 0] = 1.0
+
+    fast, fast_hidden = critic(state, hidden, starts, index)
+    reference, reference_hidden = critic.forward_by_definition(state, hidden, starts, index)
+    assert fast.shape == (T, B, n) and fast_hidden.shape == (B, n, H)
+    # each step's 7 layers carry the hidden state's rounding on over the chunk's T steps
+    tol = sum_tolerance(terms=T * 7 * (3 * H + S + 8), magnitude=50.0, dtype=F64)
+    torch.testing.assert_close(fast, reference, **tol)
+    torch.testing.assert_close(fast_hidden, reference_hidden, **tol)
+
+    weights = torch.randn(fast.shape, generator=gen, dtype=F64)
+    fast_grads = torch.autograd.grad((fast * weights).sum(), list(critic.parameters()))
+    reference_grads = torch.autograd.grad((reference * weights).sum(), list(critic.parameters()))
+    grad_tol = sum_tolerance(terms=T * B * N * 7 * (3 * H + S + 8), magnitude=50.0, dtype=F64)
+    for name, a, b in zip([n for n, _ in critic.named_parameters()], fast_grads, reference_grads, strict=True):
+        torch.testing.assert_close(a, b, **grad_tol, msg=lambda m, name=name: f"{name}: {m}")
+        assert a.abs().max() > 0, f"{name}: no gradient"  # every parameter counts, the id terms' included
+
+
 def test_every_layer_norm_is_the_authors_placement_and_takes_bias_deltas():
     """`layer_norm="every-layer"`: fc -> ReLU -> LayerNorm for fc1, fc2, fc3 and fc6, as the authors'
     actor; the default has no such norms. With `add_lora(bias=True)` each of them gets per-agent deltas,
