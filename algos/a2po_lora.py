@@ -118,6 +118,7 @@ from sb3_lorasa.provenance import run_metadata, warn_version_changes
 from sb3_lorasa.run import (
     architecture,
     close_run,
+    critic_start_state,
     eval_only,
     final_state_value,
     find_clusters,
@@ -669,11 +670,7 @@ def main(args: Args) -> Path:
     vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins = start_envs(
         args, options, resumed.env_state if resumed else None, actor, device, iteration
     )
-    critic_hidden = None  # [2] the recurrent critic's state, carried like the actor's
-    if recurrent_critic:
-        saved = resumed.env_state if resumed else None
-        critic_hidden = (torch.as_tensor(saved["critic_hidden"], device=device) if saved is not None
-                         else critic.initial_state(E, device))
+    critic_hidden = critic_start_state(critic, resumed.env_state if resumed else None, E, device)  # [2]
 
     def save(step: int) -> Path:
         envs_now = (vec_env, next_obs, next_starts, hidden, recent_returns, recent_wins)

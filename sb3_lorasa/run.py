@@ -214,6 +214,17 @@ def start_envs(
 # ---- The critic's values of a rollout [2] -----------------------------------------------------------------
 
 
+def critic_start_state(critic: torch.nn.Module, env_state: dict | None, n_envs: int, device: torch.device
+                       ) -> torch.Tensor | None:
+    """A recurrent critic's hidden state at the start of a run, carried through rollouts like the
+    actor's: a checkpoint's (`env_state`, on --resume), else zeros; None for the MLP critic."""
+    if not isinstance(critic, RecurrentCritic):
+        return None
+    if env_state is not None:
+        return torch.as_tensor(env_state["critic_hidden"], device=device)
+    return critic.initial_state(n_envs, device)
+
+
 @torch.no_grad()
 def final_state_value(critic: torch.nn.Module, final_state: torch.Tensor, hidden_row: torch.Tensor | None
                       ) -> torch.Tensor:
