@@ -306,10 +306,11 @@ def methods_table(runs: list[Run], agg: dict, reps: int) -> str:
                   for base in ("ps", "nps")]
             params = {r.meta.get("actor_trainable") for r in group} - {None}
             entropy = [r.meta["entropy"][-1][1] for r in group if r.meta.get("entropy")]
-            hours = sum(r.meta.get("train_s") or 0 for r in group) / 3600
+            timed = [r.meta.get("train_s") for r in group]  # cells from before it was recorded have none
+            hours = f"{sum(timed) / 3600:.1f}" if all(timed) else ""
             lines.append(f"| {key[0]} / {key[1]} | {method} | {len(values)} | {fmt(agg[key][method]['iqm'], digits)} | "
                          f"{vs[0]} | {vs[1]} | {', '.join(f'{p:,.0f}' for p in sorted(params))} | "
-                         f"{f'{np.mean(entropy):.2f}' if entropy else ''} | {hours:.1f} |")
+                         f"{f'{np.mean(entropy):.2f}' if entropy else ''} | {hours} |")
     return "\n".join(lines)
 
 

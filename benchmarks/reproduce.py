@@ -79,6 +79,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -168,8 +169,11 @@ SPS = {"3m": 3900, "8m": 1000, "2s3z": 3000, "3s5z": 1000, "1c3s5z": 900, "MMM":
 # `python algos/mappo_lora.py --preset paper --env ENV --rank 0` for 6 iterations, the median SPS.
 # walker3x2 remeasured on 2026-12-21 at 22:27 with the authors' networks the preset now sets (LayerNorm
 # after every layer, recurrent critic): 1789 and 2063 (2700 with the MLP critic, 3290 with neither).
-# MMM2 is the rate of the grid's cells, which keep the networks they started with (Grid.env_flags).
-PRESET_SPS = {"walker3x2": 1930, "MMM2": 1580}
+# MMM2: the grid's seed 1 PS cell on 5746398 (the recurrent critic's first layer once per state), over its
+# first 316 iterations beside another run, on 2026-12-24's slower machine (AVX2 only): median 830. Before
+# 5746398 the same cell ran at 1160 beside a walker3x2 cell on the day's first machine and at 700 on this
+# one (its first cells, with the MLP critic and LayerNorms on the input and the GRU only: 1580).
+PRESET_SPS = {"walker3x2": 1930, "MMM2": 830}
 # Greedy evaluation, env steps/s: 10 episodes of a trained halfcheetah2x3 policy (1000 steps each) took
 # 6.6 s; combat maps are left at the older 3000 (32 episodes of 3m took 0.8 s).
 EVAL_SPS = {True: 1500, False: 3000}  # by envs.is_mamujoco
@@ -192,7 +196,6 @@ class Grid:
     paired: bool = True  # False: a LoRA method runs as one script run, not from its base run's checkpoint
     method_seeds: dict[str, list[int]] = field(default_factory=dict)  # a method's own seeds (else `seeds`)
     env_methods: dict[str, list[str]] = field(default_factory=dict)  # an env's own methods (else `methods`)
-    env_flags: dict[str, list[str]] = field(default_factory=dict)  # an env's own flags, after `flags`
     switch: str | None = None  # "paper": LoRA methods without a switch of their own switch at the paper's step
 
 
@@ -228,9 +231,8 @@ GRIDS = {
                   {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
                   method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]},
                   env_methods={"walker3x2": ["ps", "ps+lora", "nps"], "MMM2": ["ps-pilot", "ps", "ps+lora"]},
-                  # MMM2's cells started (2026-12-21) before the preset took the authors' networks; they
-                  # keep the ones they started with, so that each PS+LoRA cell matches its PS run
-                  env_flags={"MMM2": ["--layer-norm", "input-gru", "--critic", "mlp"]},
+                  # MMM2's first cells (2026-12-21 to 24, docs/benchmarks/paper-medivac200) ran with medivacs
+                  # spawning at full energy; the env was fixed and they restart with the preset as it is.
                   switch="paper"),
     "smoke": Grid(["3m", "halfcheetah2x3"], ["ps", "ps+lora"], [1, 2], {"3m": 1200, "halfcheetah2x3": 1200},
                   flags=["--num-envs", "2", "--num-steps", "100", "--save-interval", "1"],
@@ -253,8 +255,7 @@ class GridCell(Cell):
         super().__init__(runs_dir, algo, env, method, seed, budget, g.env_methods.get(env, g.methods), methods,
                          eval_interval=max(budget // g.evals_per_run, 1))  # a pilot keeps the full runs' evals
         episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
-        self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags,
-                      *g.env_flags.get(env, [])]
+        self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
         self.runs_dir, self.grid = runs_dir, g
 
     def spec(self) -> dict:
@@ -610,13 +611,14 @@ def run_seconds(env: str, steps: float, eval_interval: int, episodes: int, legs:
 
 def plan(cells: list[GridCell], workers: int) -> str:
     """The cells and an estimated wall time from `SPS` (training, evals, process start-ups) of those
-    not finished yet."""
+    not finished yet, less the steps a partly run cell has done (its latest checkpoint)."""
     seconds = 0.0
     todo = [cell for cell in cells if cell.final() is None]
     for cell in todo:
         steps = cell.budget - (cell.switch if cell.base is not None and cell.switch != "auto" else 0)
         if cell.base is not None and cell.switch == "auto":
             steps = cell.budget // 2  # auto switches between 10% and 70%; assume the middle
+        steps = max(steps - grid.latest_step(cell.path), 0)  # a LoRA run counts its steps from the switch
         cost = 1.05 if "nps" in cell.method else 1.0
         if cell.algo == "a2po":  # its update is 1.9-2.7x MAPPO's on combat maps, 1.1x on MaMuJoCo
             cost *= 1.1 if envs.is_mamujoco(cell.env) else 2.0  # (docs/benchmarks.md)
@@ -626,7 +628,7 @@ def plan(cells: list[GridCell], workers: int) -> str:
         seconds += run_seconds(cell.env, steps, cell.eval_interval, episodes, legs, cost, sps)
     hours = seconds / 3600
     return (f"{len(cells)} cells, {len(cells) - len(todo)} finished; the rest about {hours:.1f} worker-hours: "
-            f"{hours / workers:.1f} h on {workers} workers")
+            f"{hours / workers:.1f} h on {workers} worker{'s' if workers > 1 else ''}")
 
 
 def main() -> None:
@@ -711,6 +713,9 @@ def main() -> None:
     if not opts.plots_only:
         if opts.launcher == "local":
             launcher = LocalLauncher(opts.workers)
+            # A job a script starts in the background (`cmd &`) begins with SIGINT ignored; take it back,
+            # so that `kill -INT` stops the grid as Ctrl-C does.
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         else:
             if opts.submitit_cluster == "slurm" and (problem := check_slurm(opts.partition, opts.time)):
                 sys.exit(f"error: {problem}")

@@ -205,6 +205,10 @@ def test_methods_table_compares_every_method_with_ps_and_nps_and_sums_training_h
     assert [c[2] for c in cells.values()] == ["5", "5", "5"] and cells["ps+lora"][6] == "420"
     assert cells["ps"][7] == "4.00"  # the last eval's entropy, mean over seeds 0..4: 2, 3, 4, 5, 6
     assert cells["nps"][8] == f"{720 * 15 / 3600:.1f}"  # 720 s times 1 + 2 + ... + 5, in hours
+    untimed = [replace(r, meta={k: v for k, v in r.meta.items() if k != "train_s" or r.seed})
+               for r in runs]  # seed 0's cells ran before the cells recorded their training time
+    rows = report.methods_table(untimed, report.aggregate(untimed, 500), 500).splitlines()[2:]
+    assert all(row.endswith("|  |") for row in rows)  # unknown, not 0.0
     assert report.methods_table([replace(r, meta={}) for r in runs], report.aggregate(runs, 500), 500) == ""
 
 
@@ -292,6 +296,19 @@ def test_plan_counts_only_the_cells_still_to_run(tmp_path):
     assert reproduce.plan(cells, 2) == "2 cells, 2 finished; the rest about 0.0 worker-hours: 0.0 h on 2 workers"
 
 
+def test_plan_leaves_out_the_steps_a_partly_run_cell_has_done(tmp_path):
+    def hours(cells):
+        return float(reproduce.plan(cells, 1).split("about ")[1].split(" ")[0])
+
+    g = reproduce.Grid(["3m"], ["ps", "ps+lora@0.5"], [1], {"3m": 40_000_000})
+    base, lora = reproduce.grid_cells(tmp_path, g)
+    fresh = hours([base, lora])  # 40M + 20M steps
+    fake_run(base.path, [20_000_000], [0.5])  # half of PS done
+    assert hours([base, lora]) == pytest.approx(fresh * 2 / 3, abs=0.1)  # it prints hours to 0.1
+    fake_run(lora.path, [10_000_000], [0.5])  # and half of PS+LoRA, whose steps count from the switch
+    assert hours([base, lora]) == pytest.approx(fresh / 2, abs=0.1)
+
+
 def test_local_schedule_hands_out_cells_as_workers_free_up_lora_cells_first(tmp_path):
     cells = reproduce.grid_cells(tmp_path, reproduce.Grid(["3m"], ["ps", "ps+lora", "nps"], [1], {"3m": 2000}))
     started = []
@@ -353,10 +370,9 @@ def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
         assert base.keeps == [step] and (lora.switch, lora.base) == (step, base.path)
         first, keep, rest = grid.commands(base, tmp_path, base.extra)
         episodes = "10" if env == "walker3x2" else "32"
-        # MMM2's cells keep the LayerNorm placement they started with, the PS run and its PS+LoRA cell alike
-        pinned = ["--layer-norm", "input-gru", "--critic", "mlp"] if env == "MMM2" else []
-        assert first[-8 - len(pinned):] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset",
-                                            "paper", *pinned, "--total-timesteps", str(step)]
+        # the preset as it is on both envs: no flag pins a network choice of an older revision
+        assert first[-8:] == ["--eval-interval", "200000", "--eval-episodes", episodes, "--preset", "paper",
+                              "--total-timesteps", str(step)]
         assert lora.extra == base.extra
         assert first[first.index("--rank") + 1] == "0" and keep == grid.KEEP_SWITCH  # PS, not the preset's rank
         assert rest[rest.index("--total-timesteps") + 1] == "12000000"
