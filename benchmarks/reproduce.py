@@ -714,7 +714,8 @@ def main() -> None:
         if opts.launcher == "local":
             launcher = LocalLauncher(opts.workers)
             # A job a script starts in the background (`cmd &`) begins with SIGINT ignored; take it back,
-            # so that `kill -INT` stops the grid as Ctrl-C does.
+            # so that `kill -INT -<process group>` stops the grid as Ctrl-C does. The signal must reach the
+            # group: the grid does not pass it on, so its pid alone leaves the running cells training.
             signal.signal(signal.SIGINT, signal.default_int_handler)
         else:
             if opts.submitit_cluster == "slurm" and (problem := check_slurm(opts.partition, opts.time)):
