@@ -9,7 +9,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
     python benchmarks/reproduce.py --grid beyond --workers 2      # docs/phase2.md's options: 4.4 h from scratch
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
-    python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (see Sizing)
+    python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (--plan: 13 h)
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
     python benchmarks/reproduce.py --grid main --reuse docs/benchmarks/main   # only the cells not yet published
@@ -195,8 +195,15 @@ class Grid:
     inference_rounds: int = 3  # rounds that time each actor for the inference figure
     paired: bool = True  # False: a LoRA method runs as one script run, not from its base run's checkpoint
     method_seeds: dict[str, list[int]] = field(default_factory=dict)  # a method's own seeds (else `seeds`)
-    env_methods: dict[str, list[str]] = field(default_factory=dict)  # an env's own methods (else `methods`)
+    env_seeds: dict[str, list[int]] = field(default_factory=dict)  # an env's own seeds (else `seeds`)
+    env_methods: dict[str, list[str]] = field(default_factory=dict)  # an env's own methods, those in `methods`
     switch: str | None = None  # "paper": LoRA methods without a switch of their own switch at the paper's step
+
+    def methods_of(self, env: str) -> list[str]:
+        return [m for m in self.env_methods.get(env, self.methods) if m in self.methods]
+
+    def seeds_of(self, env: str, method: str) -> list[int]:
+        return self.method_seeds.get(method, self.env_seeds.get(env, self.seeds))
 
 
 GRIDS = {
@@ -226,10 +233,12 @@ GRIDS = {
                      {"halfcheetah2x3": 3_000_000, "3s5z": 1_000_000}),
     # The paper's own settings at its budget (issue 37): MAPPO with `--preset paper`, 12M steps, switched
     # where the paper switches (walker3x2 at 2M, MMM2 at 7M), an eval every 200k (the preset's on
-    # MaMuJoCo; 160k on SMAC maps), NPS on 3 seeds, and a 3M PS pilot on MMM2 to see that PS learns it.
-    "paper": Grid(["walker3x2", "MMM2"], ["ps", "ps+lora", "nps", "ps-pilot"], [1, 2, 3, 4, 5],
+    # MaMuJoCo; 160k on SMAC maps). Cut to 12 h on 2 workers as the issue says (docs/reproducing.md):
+    # no NPS, MMM2 on 3 seeds. `--methods ps ps+lora nps ps-pilot` adds NPS on 3 seeds and the 3M PS
+    # pilot on MMM2 (to see that PS learns it; the PS cells cover its 3M), `--seeds` gives every env its seeds.
+    "paper": Grid(["walker3x2", "MMM2"], ["ps", "ps+lora"], [1, 2, 3, 4, 5],
                   {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
-                  method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]},
+                  method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]}, env_seeds={"MMM2": [1, 2, 3]},
                   env_methods={"walker3x2": ["ps", "ps+lora", "nps"], "MMM2": ["ps-pilot", "ps", "ps+lora"]},
                   # MMM2's first cells (2026-12-21 to 24, docs/benchmarks/paper-medivac200) ran with medivacs
                   # spawning at full energy; the env was fixed and they restart with the preset as it is.
@@ -252,7 +261,7 @@ class GridCell(Cell):
         if g.switch:
             methods = {name: replace(m, switch=g.switch) if m.base and m.switch is None else m
                        for name, m in methods.items()}
-        super().__init__(runs_dir, algo, env, method, seed, budget, g.env_methods.get(env, g.methods), methods,
+        super().__init__(runs_dir, algo, env, method, seed, budget, g.methods_of(env), methods,
                          eval_interval=max(budget // g.evals_per_run, 1))  # a pilot keeps the full runs' evals
         episodes = g.eval_episodes or EVAL_EPISODES[envs.is_mamujoco(env)]
         self.extra = ["--eval-interval", str(self.eval_interval), "--eval-episodes", str(episodes), *g.flags]
@@ -269,8 +278,8 @@ class GridCell(Cell):
 
 def grid_cells(runs_dir: Path, g: Grid) -> list[GridCell]:
     n_agents = {env: len(envs.make_env(env).possible_agents) for env in g.envs}
-    return [GridCell(runs_dir, g, a, e, m, s) for a in g.algos for e in g.envs for m in g.env_methods.get(e, g.methods)
-            for s in g.method_seeds.get(m, g.seeds)
+    return [GridCell(runs_dir, g, a, e, m, s) for a in g.algos for e in g.envs for m in g.methods_of(e)
+            for s in g.seeds_of(e, m)
             if not (m.startswith("seps") and n_agents[e] < 3)]  # SePS clusters need >= 3 agents
 
 
@@ -684,8 +693,8 @@ def main() -> None:
         parser.error("give --grid, or --envs and --methods")
     g.envs, g.methods = opts.envs or g.envs, opts.methods or g.methods
     g.seeds, g.algos = opts.seeds or g.seeds, opts.algos or g.algos
-    g.env_methods = {env: [m for m in ms if m in g.methods] for env, ms in g.env_methods.items()}
-    g.method_seeds = {} if opts.seeds else g.method_seeds  # --seeds gives every method those seeds
+    if opts.seeds:  # every env and method gets those seeds
+        g.method_seeds, g.env_seeds = {}, {}
     g.evals_per_run, g.eval_episodes = opts.evals_per_run or g.evals_per_run, opts.eval_episodes or g.eval_episodes
     g.flags = [*g.flags, *shlex.split(opts.extra_flags)]
     g.budgets = {env: opts.total_timesteps or g.budgets.get(env) or DEFAULT_BUDGET[envs.is_mamujoco(env)]

@@ -353,15 +353,20 @@ def test_report_check_finds_a_stale_table(smoke_grid, tmp_path):
 
 
 def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
-    """The paper grid: its own methods per env, NPS on 3 seeds, a quarter-budget PS pilot on one seed
-    that pairs with nothing, and PS+LoRA from the PS run's checkpoint at the paper's switch step."""
+    """The paper grid: cut as the issue says (no NPS, MMM2 on 3 seeds); with every method, its own
+    methods per env, NPS on 3 seeds, a quarter-budget PS pilot on one seed that pairs with nothing,
+    and PS+LoRA from the PS run's checkpoint at the paper's switch step."""
     g = reproduce.Grid(**reproduce.GRIDS["paper"].__dict__)
+    cut = {(c.env, c.method, c.seed) for c in reproduce.grid_cells(tmp_path, g)}
+    assert cut == {(env, m, s) for env, seeds in (("walker3x2", [1, 2, 3, 4, 5]), ("MMM2", [1, 2, 3]))
+                   for m in ("ps", "ps+lora") for s in seeds}
+    g.methods = ["ps", "ps+lora", "nps", "ps-pilot"]
     cells = {(c.env, c.method, c.seed): c for c in reproduce.grid_cells(tmp_path, g)}
     assert sorted({(env, method) for env, method, _ in cells}) == [
         ("MMM2", "ps"), ("MMM2", "ps+lora"), ("MMM2", "ps-pilot"),
         ("walker3x2", "nps"), ("walker3x2", "ps"), ("walker3x2", "ps+lora")]
     assert sorted(s for env, m, s in cells if m == "nps") == [1, 2, 3]
-    assert [s for env, m, s in cells if m == "ps-pilot"] == [1] and len(cells) == 24
+    assert [s for env, m, s in cells if m == "ps-pilot"] == [1] and len(cells) == 20
     pilot = cells["MMM2", "ps-pilot", 1]
     assert (pilot.budget, pilot.eval_interval, pilot.keeps, pilot.base) == (3_000_000, 200_000, [], None)
     assert pilot.path.name == "MMM2__mappo__ps-pilot__1__3000k"
@@ -379,6 +384,15 @@ def test_paper_grid_cells_seeds_pilot_and_switch_steps(tmp_path):
     # a smaller budget scales the paper's switch with it, to an eval step
     g.budgets = {"walker3x2": 1_200_000, "MMM2": 1_200_000}
     assert reproduce.GridCell(tmp_path, g, "mappo", "walker3x2", "ps+lora", 1).switch == 200_000
+
+
+def test_paper_grid_cli_cut_and_every_method(tmp_path):
+    """`--grid paper` plans the cut grid (16 cells); `--methods` adds NPS and the pilot, and `--seeds`
+    gives every env and method the seeds it names (3 methods on each env, one seed)."""
+    runs = ["--runs-dir", str(tmp_path), "--plan"]
+    for flags, cells in (([], 16), (["--methods", "ps", "ps+lora", "nps", "ps-pilot", "--seeds", "1"], 6)):
+        done = reproduce_cli("--grid", "paper", *flags, *runs)
+        assert done.returncode == 0 and f"{cells} cells, 0 finished" in done.stdout, done.stdout + done.stderr
 
 
 def test_after_a_ctrl_c_no_cell_starts_another_leg(tmp_path, monkeypatch):
