@@ -475,14 +475,15 @@ REFERENCE_POINTS = {
 
 def plot_curves(runs: list[Run], reps: int, path: Path) -> Path:
     """IQM curves per env with 95% CI bands; a dotted line at each method's switch step, and the
-    `REFERENCE_POINTS` that fall within the steps of the panel."""
+    `REFERENCE_POINTS` that fall within the steps of the panel. A method has one colour in every panel."""
     plt = _pyplot()
     curve = curves(runs, reps)
+    colour = {m: f"C{i % 10}" for i, m in enumerate(dict.fromkeys(r.method for r in runs))}
     fig, axes = _panels(plt, len(curve))
     for ax, ((algo, env), by_method) in zip(axes, sorted(curve.items()), strict=True):
         last = max(steps[-1] for steps, *_ in by_method.values())
         for method, (steps, iqm, lo, hi) in by_method.items():
-            (line,) = ax.plot(steps / 1e3, iqm, label=method)
+            (line,) = ax.plot(steps / 1e3, iqm, label=method, color=colour[method])
             ax.fill_between(steps / 1e3, lo, hi, color=line.get_color(), alpha=0.2)
             switch = {r.meta.get("switch_step") for r in runs if (r.algo, r.env, r.method) == (algo, env, method)}
             if len(switch) == 1 and (step := switch.pop()):
