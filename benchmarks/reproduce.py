@@ -9,7 +9,7 @@ draw the figures and print the claims table.
     python benchmarks/reproduce.py --grid main --algos a2po --envs 2s3z walker3x2   # A2PO, about 1.7 h
     python benchmarks/reproduce.py --grid beyond --workers 2      # docs/phase2.md's options: 4.4 h from scratch
     python benchmarks/reproduce.py --envs 2s3z --methods ps ps+lora --seeds 1 2 3 --total-timesteps 200000
-    python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (--plan: 13 h)
+    python benchmarks/reproduce.py --grid paper --workers 2       # the paper's settings at 12M (--plan: 17 h)
     python benchmarks/reproduce.py --grid main --plan             # the cells and an estimated wall time
     python benchmarks/reproduce.py --grid main --plots-only       # figures and claims from results on disk
     python benchmarks/reproduce.py --grid main --reuse docs/benchmarks/main   # only the cells not yet published
