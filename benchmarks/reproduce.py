@@ -233,9 +233,10 @@ GRIDS = {
                      {"halfcheetah2x3": 3_000_000, "3s5z": 1_000_000}),
     # The paper's own settings at its budget (issue 37): MAPPO with `--preset paper`, 12M steps, switched
     # where the paper switches (walker3x2 at 2M, MMM2 at 7M), an eval every 200k (the preset's on
-    # MaMuJoCo; 160k on SMAC maps). Cut to 12 h on 2 workers as the issue says (docs/reproducing.md):
-    # no NPS, MMM2 on 3 seeds. `--methods ps ps+lora nps ps-pilot` adds NPS on 3 seeds and the 3M PS
-    # pilot on MMM2 (to see that PS learns it; the PS cells cover its 3M), `--seeds` gives every env its seeds.
+    # MaMuJoCo; 160k on SMAC maps). Cut as the issue says for a plan over 12 h on 2 workers
+    # (docs/reproducing.md): no NPS, MMM2 on 3 seeds. `--methods ps ps+lora nps ps-pilot` adds NPS on 3
+    # seeds and the 3M PS pilot on MMM2 (to see that PS learns it; the PS cells cover its 3M), `--seeds`
+    # gives every env its seeds.
     "paper": Grid(["walker3x2", "MMM2"], ["ps", "ps+lora"], [1, 2, 3, 4, 5],
                   {"walker3x2": 12_000_000, "MMM2": 12_000_000}, flags=["--preset", "paper"], evals_per_run=60,
                   method_seeds={"nps": [1, 2, 3], "ps-pilot": [1]}, env_seeds={"MMM2": [1, 2, 3]},
