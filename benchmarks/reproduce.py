@@ -322,9 +322,9 @@ def write_results(cell: GridCell) -> None:
     (cell.path / "cell.json").write_text(json.dumps(meta, indent=1))
 
 
-def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
-    """The runs of a published grid folder that are cells of this grid with the same budget and eval
-    interval, and their marl-eval record; a cell that has finished on disk here is not taken from it."""
+def published(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
+    """The runs of a published grid folder (`--reuse`) that are cells of this grid with the same budget
+    and eval interval, and the folder's whole marl-eval record."""
     import report  # benchmarks/report.py
 
     try:
@@ -332,9 +332,19 @@ def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
         merged = json.loads((folder / "marl_eval.json").read_text())
     except (OSError, ValueError, KeyError) as err:
         sys.exit(f"error: --reuse {folder}: not a grid's results folder with runs.json and marl_eval.json ({err})")
+    by_id = {identity(c): c for c in cells}
+    return [r for r in runs if (cell := by_id.get(identity(r))) is not None
+            and (r.meta["budget"], r.meta["eval_interval"]) == (cell.budget, cell.eval_interval)], merged
+
+
+def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
+    """The cells a published grid folder holds (see `published`) and their marl-eval record; a cell that
+    has finished on disk here is not taken from it."""
+    import report  # benchmarks/report.py
+
+    runs, merged = published(folder, cells)
     wanted = {identity(c): c for c in cells if c.final() is None}
-    runs = [r for r in runs if (cell := wanted.get(identity(r))) is not None
-            and (r.meta["budget"], r.meta["eval_interval"]) == (cell.budget, cell.eval_interval)]
+    runs = [r for r in runs if identity(r) in wanted]
     # A paired LoRA cell that runs here needs its base run's switch checkpoint, so that base runs too.
     taken = {identity(r) for r in runs}
     key_of = {c.path: key for key, c in wanted.items()}
@@ -357,17 +367,24 @@ def _not_parked(folder: str, names: list[str]) -> list[str]:  # shutil.copytree'
     return [name for name in names if _left_behind(name)]
 
 
-def park(cells: list[GridCell], folder: Path) -> str:
-    """Copy to `folder/<cell>` what each unfinished cell needs to resume elsewhere, and each finished cell
-    that an unfinished LoRA cell starts from: its progress CSVs and metadata, its latest checkpoint and
-    its kept switch checkpoints; not the pickled envs (a resumed cell starts new episodes), tensorboard's
-    events or the cell's console log (`<cell>.log`, megabytes on a long run)."""
-    unfinished = {c.path for c in cells if c.final() is None}
+def park(cells: list[GridCell], folder: Path, recorded: set = frozenset()) -> str:
+    """Copy to `folder/<cell>` what each cell needs to resume, or to count as finished, elsewhere: its
+    progress CSVs and metadata, its latest checkpoint and its kept switch checkpoints; not the pickled
+    envs (a resumed cell starts new episodes), tensorboard's events or the cell's console log
+    (`<cell>.log`, megabytes on a long run). A cell whose results the grid's published record holds
+    (`recorded`, the identities `published` finds) needs none of this, unless an unfinished LoRA cell
+    starts from its switch checkpoint: its copy in `folder`, parked while it ran, is removed."""
+    unfinished = {c.path for c in cells if identity(c) not in recorded and c.final() is None}
     bases = {c.base for c in cells if c.path in unfinished and c.base is not None}
-    parked = []
+    parked, removed = [], []
     for cell in cells:
         latest = cell.path / "checkpoints" / "latest"
-        if not latest.exists() or (cell.path not in unfinished and cell.path not in bases):
+        if identity(cell) in recorded and cell.path not in bases:
+            if (folder / cell.path.name).is_dir():
+                shutil.rmtree(folder / cell.path.name)
+                removed.append(cell.path.name)
+            continue
+        if not latest.exists():
             continue
         tmp = folder / f".{cell.path.name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
@@ -383,7 +400,9 @@ def park(cells: list[GridCell], folder: Path) -> str:
         shutil.rmtree(folder / cell.path.name, ignore_errors=True)
         tmp.rename(folder / cell.path.name)
         parked.append(f"{cell.path.name} at step {grid.latest_step(cell.path)}")
-    return f"parked {len(parked)} cells in {folder}" + "".join(f"\n  {line}" for line in parked)
+    return (f"parked {len(parked)} cells in {folder}" + "".join(f"\n  {line}" for line in parked)
+            + (f"\nremoved {len(removed)} parked cells the record holds" if removed else "")
+            + "".join(f"\n  {name}" for name in removed))
 
 
 def restore(cells: list[GridCell], folder: Path) -> str:
@@ -671,8 +690,10 @@ def main() -> None:
                         "docs/benchmarks/main): count the cells it has as finished, run the rest, and report both "
                         "(a grid split across machines or sessions, where only that folder travels)")
     parser.add_argument("--park", type=Path, metavar="FOLDER",
-                        help="copy what the unfinished cells need to resume (progress CSVs, latest and switch "
-                        "checkpoints; not the pickled envs) to FOLDER/<cell>, and exit; safe while the grid runs")
+                        help="copy what each cell needs to resume or count as finished elsewhere (progress CSVs, "
+                        "latest and switch checkpoints; not the pickled envs) to FOLDER/<cell>, and exit; safe while "
+                        "the grid runs. With --reuse, the cells its record holds are left out and their old copies "
+                        "removed")
     parser.add_argument("--restore", type=Path, metavar="FOLDER",
                         help="first copy the cells parked in FOLDER into the runs folder (where a cell has no "
                         "checkpoint yet), then run as usual: a grid that spans machines resumes its cells")
@@ -712,7 +733,7 @@ def main() -> None:
     if opts.reuse:
         print(f"{len(done)} cells reused from {opts.reuse}")
     if opts.park:
-        print(park(cells, opts.park))
+        print(park(cells, opts.park, {identity(r) for r in published(opts.reuse, cells)[0]} if opts.reuse else set()))
         return
     if opts.restore:
         print(restore(cells, opts.restore))

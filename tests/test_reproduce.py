@@ -112,6 +112,32 @@ def test_parked_cells_resume_on_a_machine_without_the_run_folders(smoke_grid, tm
     assert cells[base].final() is not None and cells[lora].start() is not None  # the LoRA cell can start at once
 
 
+def test_park_leaves_out_what_the_record_holds(smoke_grid, tmp_path):
+    """Without a record, `--park` parks every cell, finished or not, so no result lives on one machine
+    only; with `--reuse`, it leaves out and removes the cells the record holds, but keeps the base run
+    that an unfinished LoRA cell (here one the record lacks) starts from."""
+    runs, out = smoke_grid
+    here, parked, published = tmp_path / "here", tmp_path / "parked", tmp_path / "published"
+    shutil.copytree(runs, here)
+    base, lora = "3m__mappo__ps__2__1k", "3m__mappo__ps+lora__2__1k"
+    shutil.rmtree(here / lora)
+    smoke = ["--grid", "smoke", "--runs-dir", str(here)]
+    done = reproduce_cli(*smoke, "--park", str(parked))
+    assert done.returncode == 0, done.stderr[-3000:]
+    cells = sorted(p.name for p in here.iterdir() if (p / "checkpoints" / "latest").exists())
+    assert len(cells) == 7 and sorted(p.name for p in parked.iterdir()) == cells
+    published.mkdir()
+    for name in (report.RECORD, "marl_eval.json"):
+        shutil.copy(out / name, published / name)
+    record = json.loads((published / report.RECORD).read_text())
+    record["runs"] = [r for r in record["runs"] if (r["env"], r["method"], r["seed"]) != ("3m", "ps+lora", 2)]
+    (published / report.RECORD).write_text(json.dumps(record))
+    again = reproduce_cli(*smoke, "--park", str(parked), "--reuse", str(published))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert sorted(p.name for p in parked.iterdir()) == [base]
+    assert "parked 1 cells" in again.stdout and "removed 6 parked cells the record holds" in again.stdout
+
+
 def test_slurm_launcher_through_submitit_local_executor(tmp_path):
     runs = tmp_path / "runs"
     done = reproduce_cli("--envs", "3m", "--methods", "ps", "ps+lora", "--seeds", "3", "--total-timesteps", "800",
