@@ -347,10 +347,12 @@ def beyond_table(runs: list[Run], agg: dict, reps: int, rows: dict[str, str], lo
 
 
 def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None:
-    """The policy entropy (`losses/entropy`) at each eval, mean over seeds, per env: PS and phase-2 rows."""
+    """The policy entropy (`losses/entropy`) at each eval, mean over seeds, per env: PS (black) and
+    phase-2 rows, a row in one colour in every panel."""
     keys = sorted({(r.algo, r.env) for r in runs if r.method in methods and r.meta.get("entropy")})
     if not keys:
         return None
+    colour = {m: f"C{i % 10}" for i, m in enumerate(dict.fromkeys(m for m in methods if m != "ps"))}
     plt = _pyplot()
     fig, axes = _panels(plt, len(keys))
     for ax, key in zip(axes, keys, strict=True):
@@ -361,7 +363,7 @@ def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None
                 n = min(len(g) for g in group)
                 steps = group[0][-n:, 0]
                 ax.plot(steps, np.mean([g[-n:, 1] for g in group], 0), label=method,
-                        **({"color": "black", "lw": 2} if method == "ps" else {}))
+                        **({"color": "black", "lw": 2} if method == "ps" else {"color": colour[method]}))
         ax.set(title=f"{key[1]} ({key[0]})", xlabel="env steps", ylabel="policy entropy (mean over seeds)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
