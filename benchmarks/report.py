@@ -492,7 +492,8 @@ def plot_curves(runs: list[Run], reps: int, path: Path) -> Path:
                 ax.axvline(step / 1e3, color=line.get_color(), ls=":", lw=1)
         label, points = REFERENCE_POINTS.get(env, ("", []))
         if points := [(x, y) for x, y in points if x <= last * 1.05]:
-            ax.plot([x / 1e3 for x, _ in points], [y for _, y in points], "k*", ms=9, label=label)
+            ax.plot([x / 1e3 for x, _ in points], [y for _, y in points], "k*", ms=9, label=label,
+                    zorder=6)  # above the legend (zorder 5), which may sit over a point
         metric = runs[[r.env for r in runs].index(env)].meta["metric"].replace("_", " ")
         ax.set(title=f"{env} ({algo})", xlabel="env steps (k)", ylabel=f"greedy eval {metric} (IQM, 95% CI)")
         ax.grid(alpha=0.3)
