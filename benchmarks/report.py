@@ -352,7 +352,7 @@ def plot_entropy(runs: list[Run], methods: list[str], path: Path) -> Path | None
     keys = sorted({(r.algo, r.env) for r in runs if r.method in methods and r.meta.get("entropy")})
     if not keys:
         return None
-    colour = {m: f"C{i % 10}" for i, m in enumerate(dict.fromkeys(m for m in methods if m != "ps"))}
+    colour = _colours(m for m in methods if m != "ps")
     plt = _pyplot()
     fig, axes = _panels(plt, len(keys))
     for ax, key in zip(axes, keys, strict=True):
@@ -461,6 +461,11 @@ def _panels(plt, n: int, width: float = 4.5, height: float = 3.4):
     return fig, axes[0]
 
 
+def _colours(methods) -> dict[str, str]:
+    """One colour per method, in the order they first come, so that a method keeps it in every panel."""
+    return {m: f"C{i % 10}" for i, m in enumerate(dict.fromkeys(methods))}
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -480,7 +485,7 @@ def plot_curves(runs: list[Run], reps: int, path: Path) -> Path:
     `REFERENCE_POINTS` that fall within the steps of the panel. A method has one colour in every panel."""
     plt = _pyplot()
     curve = curves(runs, reps)
-    colour = {m: f"C{i % 10}" for i, m in enumerate(dict.fromkeys(r.method for r in runs))}
+    colour = _colours(r.method for r in runs)
     fig, axes = _panels(plt, len(curve))
     for ax, ((algo, env), by_method) in zip(axes, sorted(curve.items()), strict=True):
         last = max(steps[-1] for steps, *_ in by_method.values())

@@ -337,12 +337,12 @@ def published(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
             and (r.meta["budget"], r.meta["eval_interval"]) == (cell.budget, cell.eval_interval)], merged
 
 
-def reused_runs(folder: Path, cells: list[GridCell]) -> tuple[list, dict]:
-    """The cells a published grid folder holds (see `published`) and their marl-eval record; a cell that
-    has finished on disk here is not taken from it."""
+def reused_runs(held: tuple[list, dict], cells: list[GridCell]) -> tuple[list, dict]:
+    """The cells a published grid folder holds (`held`, what `published` read) and their marl-eval
+    record; a cell that has finished on disk here is not taken from it."""
     import report  # benchmarks/report.py
 
-    runs, merged = published(folder, cells)
+    runs, merged = held
     wanted = {identity(c): c for c in cells if c.final() is None}
     runs = [r for r in runs if identity(r) in wanted]
     # A paired LoRA cell that runs here needs its base run's switch checkpoint, so that base runs too.
@@ -727,13 +727,14 @@ def main() -> None:
         cells = grid_cells(runs_dir, g)
     except ValueError as err:
         parser.error(str(err))
-    reused = reused_runs(opts.reuse, cells) if opts.reuse else ([], {})
+    held = published(opts.reuse, cells) if opts.reuse else ([], {})
+    reused = reused_runs(held, cells) if opts.reuse else ([], {})
     done = {identity(r) for r in reused[0]}
     to_run = [c for c in cells if identity(c) not in done]
     if opts.reuse:
         print(f"{len(done)} cells reused from {opts.reuse}")
     if opts.park:
-        print(park(cells, opts.park, {identity(r) for r in published(opts.reuse, cells)[0]} if opts.reuse else set()))
+        print(park(cells, opts.park, {identity(r) for r in held[0]}))
         return
     if opts.restore:
         print(restore(cells, opts.restore))

@@ -60,17 +60,22 @@ def test_smoke_grid_runs_reuses_aggregates_and_plots(smoke_grid, tmp_path):
     assert (plots / "learning_curves.png").exists() and (plots / "claims.md").read_text() == claims
 
 
-def test_reuse_runs_only_the_cells_a_published_record_lacks(smoke_grid, tmp_path):
-    """`--reuse FOLDER` counts the cells of a grid's runs.json as finished; a missing LoRA cell runs
-    with its base PS run (it needs its switch checkpoint), and the tables come out the same."""
-    _, out = smoke_grid
-    folder = tmp_path / "published"
+def publish_without(out, folder, missing: tuple[str, str, int]):
+    """`folder` as a published copy of the grid results in `out` whose record lacks one (env, method, seed)."""
     folder.mkdir()
     for name in (report.RECORD, "marl_eval.json"):
         shutil.copy(out / name, folder / name)
     record = json.loads((folder / report.RECORD).read_text())
-    record["runs"] = [r for r in record["runs"] if (r["env"], r["method"], r["seed"]) != ("3m", "ps+lora", 2)]
+    record["runs"] = [r for r in record["runs"] if (r["env"], r["method"], r["seed"]) != missing]
     (folder / report.RECORD).write_text(json.dumps(record))
+    return folder
+
+
+def test_reuse_runs_only_the_cells_a_published_record_lacks(smoke_grid, tmp_path):
+    """`--reuse FOLDER` counts the cells of a grid's runs.json as finished; a missing LoRA cell runs
+    with its base PS run (it needs its switch checkpoint), and the tables come out the same."""
+    _, out = smoke_grid
+    folder = publish_without(out, tmp_path / "published", ("3m", "ps+lora", 2))
     runs, again = tmp_path / "runs", tmp_path / "again"
     done = reproduce_cli("--grid", "smoke", "--runs-dir", str(runs), "--reuse", str(folder), "--out", str(again),
                          "--no-policy-figures")
@@ -126,12 +131,7 @@ def test_park_leaves_out_what_the_record_holds(smoke_grid, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     cells = sorted(p.name for p in here.iterdir() if (p / "checkpoints" / "latest").exists())
     assert len(cells) == 7 and sorted(p.name for p in parked.iterdir()) == cells
-    published.mkdir()
-    for name in (report.RECORD, "marl_eval.json"):
-        shutil.copy(out / name, published / name)
-    record = json.loads((published / report.RECORD).read_text())
-    record["runs"] = [r for r in record["runs"] if (r["env"], r["method"], r["seed"]) != ("3m", "ps+lora", 2)]
-    (published / report.RECORD).write_text(json.dumps(record))
+    publish_without(out, published, ("3m", "ps+lora", 2))
     again = reproduce_cli(*smoke, "--park", str(parked), "--reuse", str(published))
     assert again.returncode == 0, again.stderr[-3000:]
     assert sorted(p.name for p in parked.iterdir()) == [base]
