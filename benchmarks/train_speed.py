@@ -31,7 +31,6 @@ import contextlib
 import csv
 import io
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -50,6 +49,7 @@ import envs  # noqa: E402
 from sb3_lorasa.analysis import actor_sizes  # noqa: E402
 from sb3_lorasa.lora import add_lora, merge_lora  # noqa: E402
 from sb3_lorasa.networks import RecurrentActor  # noqa: E402
+from sb3_lorasa.provenance import cpu_model  # noqa: E402
 from sb3_lorasa.vec_envs import EnvSpec, make_array_env, make_vec_env  # noqa: E402
 
 mappo = load_script("mappo_lora")
@@ -82,12 +82,9 @@ def column(rows: list[dict], key: str, phase: int | None = None) -> list[float]:
 
 
 def hardware() -> str:
-    """CPU model, core count and torch threads (the tables use one thread)."""
-    model = platform.processor() or "unknown CPU"
-    with contextlib.suppress(OSError):
-        with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
-    return f"{model}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} torch thread(s)"
+    """CPU model and torch's vector instruction set, core count and torch threads (the tables use one thread)."""
+    return (f"{cpu_model()} ({torch.backends.cpu.get_cpu_capability()}), {os.cpu_count()} cores, "
+            f"torch {torch.__version__}, {torch.get_num_threads()} torch thread(s)")
 
 
 def random_stepping_sps(env: str, num_envs: int, steps: int, seed: int = 0) -> tuple[float, str]:

@@ -5,6 +5,7 @@ checkpoint was written with other package versions.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -54,10 +55,22 @@ def _git_state() -> dict:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
+def cpu_model() -> str:
+    """The CPU's model name (`/proc/cpuinfo` on Linux, else what `platform` knows)."""
+    model = platform.processor() or "unknown CPU"
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    return model
+
+
 def run_metadata(flags: dict, device: torch.device | str) -> dict:
-    """The resolved flags, package versions, git commit and hardware (no hostname) of this process."""
+    """The resolved flags, package versions, git commit and hardware (no hostname) of this process.
+    One model name can cover CPU generations whose float results differ (AVX2 or AVX-512 kernels), so
+    the hardware names torch's vector instruction set beside it."""
     device = torch.device(device)
-    hardware = {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "device": str(device)}
+    hardware = {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "device": str(device)}
     if device.type == "cuda":
         hardware["gpu"] = torch.cuda.get_device_name(device)
     return {

@@ -19,6 +19,7 @@ import pytest
 import torch
 from _scripts import ROOT, load_script, quick_args, read_csv
 
+from sb3_lorasa import provenance
 from sb3_lorasa.checkpoints import (
     ADAPTERS_FILE,
     BACKBONE_FILE,
@@ -180,7 +181,9 @@ def test_runs_and_checkpoints_record_provenance(ps_run):
     assert metadata["versions"]["torch"] == torch.__version__
     assert all(metadata["versions"].values())
     assert set(metadata["git"]) == {"commit", "dirty"}
-    assert metadata["hardware"] == {"cpu_count": os.cpu_count(), "torch_threads": 1, "device": "cpu"}
+    capability = torch.backends.cpu.get_cpu_capability()  # AVX2 or AVX512: one model name may cover both
+    assert metadata["hardware"] == {"cpu": provenance.cpu_model(), "cpu_capability": capability,
+                                    "cpu_count": os.cpu_count(), "torch_threads": 1, "device": "cpu"}
     backbone, _, _ = load_checkpoint(ps_run)
     assert json.loads(json.dumps(backbone["metadata"])) == metadata
 
